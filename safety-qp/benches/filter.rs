@@ -1,0 +1,2 @@
+//! Placeholder replaced by the filter benchmarks.
+fn main() {}

@@ -1,0 +1,1 @@
+//! The trusted safety core (being written; see issue 2).

@@ -1,0 +1,2 @@
+//! `usvla`: the one command-line entry point (DESIGN.md section 9).
+fn main() {}

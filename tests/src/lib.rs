@@ -1,0 +1,1 @@
+//! Cross-crate system tests live in `tests/tests/`; this library only gives them a home.
