@@ -1,2 +1,45 @@
-//! `usvla`: the one command-line entry point (DESIGN.md section 9).
-fn main() {}
+//! `usvla`: the one command-line entry point of the supervisor (DESIGN.md section 9).
+//!
+//! Each subcommand lives in its own module under `commands/`; this file only parses and
+//! dispatches. Errors end the process with a one-line reason and a non-zero exit code.
+
+mod commands;
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+/// Safety-verified supervisor for autonomous robotic abdominal ultrasound.
+#[derive(Parser)]
+#[command(name = "usvla", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Closed-loop demonstration of the safety stack against a simulated skin.
+    Demo(commands::demo::DemoArgs),
+    /// The safety filter as a command-line tool.
+    #[command(subcommand)]
+    Safety(commands::safety::SafetyCommand),
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Demo(args) => commands::demo::run(&args),
+        Command::Safety(command) => commands::safety::run(command),
+    };
+    match result {
+        Ok(code) => code,
+        Err(error) => {
+            eprintln!("usvla: {}", format!("{error:#}").replace('\n', " "));
+            ExitCode::from(2)
+        }
+    }
+}

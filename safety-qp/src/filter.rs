@@ -1,0 +1,490 @@
+//! The safety filter: validate the nominal input, project it with the QP, verify, fall back.
+
+use crate::decision::{
+    ChunkDecision, Decision, FallbackReport, Outcome, SolverReport, SolverStatus, StepMargins,
+};
+use crate::fallback;
+use crate::geometry::{Pose, Step};
+use crate::limits::{Limits, LimitsError};
+use crate::path::{MM, PathBuilder, Reference, Target, VARS_PER_STEP, Weights, step_reports};
+use crate::qp::{CachedSolver, ConicProblem, ExportedQp};
+use crate::situation::Situation;
+use crate::state::FilterState;
+use crate::verifier::{Verification, verify};
+use clarabel::solver::DefaultSettings;
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+
+/// Largest chunk the chunk filter accepts.
+pub const MAX_CHUNK_LENGTH: usize = 200;
+/// Largest translation a nominal step may ask for before it is refused as garbage, m.
+const MAX_NOMINAL_STEP_M: f64 = 1.0;
+/// Largest distance of a chunk pose from the current pose before it is refused, m.
+const MAX_CHUNK_REACH_M: f64 = 2.0;
+
+/// Solver settings and objective weights (not safety limits: they change how the filter
+/// chooses within the safe set, never the set itself).
+///
+/// The iteration limit bounds the work deterministically; the time limits are wall-clock
+/// watchdogs far above the usual solve time, so that only a pathological solve hits them (and
+/// then replay reports the tick as a mismatch, because wall time cannot be replayed).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct FilterSettings {
+    /// Time limit of one tick QP, s.
+    pub tick_time_limit_s: f64,
+    /// Time limit of one chunk QP, s.
+    pub chunk_time_limit_s: f64,
+    /// Iteration limit of either QP.
+    pub max_iterations: u32,
+    /// Objective weight per mm² of position change.
+    pub position_weight: f64,
+    /// Objective weight per mrad² of rotation change.
+    pub rotation_weight: f64,
+    /// Objective weight per N² of scanning-force slack.
+    pub slack_weight: f64,
+}
+
+impl Default for FilterSettings {
+    fn default() -> Self {
+        Self {
+            tick_time_limit_s: 0.020,
+            chunk_time_limit_s: 0.250,
+            max_iterations: 60,
+            position_weight: 1.0,
+            rotation_weight: 0.01,
+            slack_weight: 1.0,
+        }
+    }
+}
+
+impl FilterSettings {
+    fn validate(&self) -> Result<(), LimitsError> {
+        let positive = [
+            ("settings.tick_time_limit_s", self.tick_time_limit_s),
+            ("settings.chunk_time_limit_s", self.chunk_time_limit_s),
+            ("settings.position_weight", self.position_weight),
+            ("settings.rotation_weight", self.rotation_weight),
+            ("settings.slack_weight", self.slack_weight),
+        ];
+        for (field, value) in positive {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(LimitsError {
+                    field: field.into(),
+                    reason: "must be positive and finite".into(),
+                });
+            }
+        }
+        if self.max_iterations == 0 {
+            return Err(LimitsError {
+                field: "settings.max_iterations".into(),
+                reason: "must be at least 1".into(),
+            });
+        }
+        Ok(())
+    }
+
+    fn weights(&self) -> Weights {
+        Weights {
+            position: self.position_weight,
+            rotation: self.rotation_weight,
+            slack: self.slack_weight,
+        }
+    }
+}
+
+/// The per-tick and per-chunk safety filter. Holds validated limits and the reusable solvers.
+pub struct SafetyFilter {
+    limits: Limits,
+    limits_hash: String,
+    settings: FilterSettings,
+    tick_solver: CachedSolver,
+    chunk_solver: CachedSolver,
+}
+
+impl SafetyFilter {
+    /// A filter for validated limits and settings.
+    pub fn new(limits: Limits, settings: FilterSettings) -> Result<Self, LimitsError> {
+        limits.validate()?;
+        settings.validate()?;
+        Ok(Self {
+            limits_hash: limits.stable_hash(),
+            tick_solver: CachedSolver::new(settings.tick_time_limit_s, settings.max_iterations),
+            chunk_solver: CachedSolver::new(settings.chunk_time_limit_s, settings.max_iterations),
+            limits,
+            settings,
+        })
+    }
+
+    /// The limits in force.
+    pub fn limits(&self) -> &Limits {
+        &self.limits
+    }
+
+    /// Hash of the limits in force.
+    pub fn limits_hash(&self) -> &str {
+        &self.limits_hash
+    }
+
+    /// Filters one nominal step `[dx, dy, dz, rx, ry, rz]` (m, rad, base frame) and decides
+    /// what to send. Never panics; any input gives a decision.
+    pub fn tick(&mut self, state: &FilterState, nominal: &[f64]) -> Decision {
+        let mut decision = Decision {
+            tick: state.tick,
+            limits_hash: self.limits_hash.clone(),
+            nominal: nominal.to_vec(),
+            nominal_rejected: None,
+            filtered: None,
+            solver: not_run(),
+            constraints: Vec::new(),
+            verification: Verification::unusable(),
+            fallback: None,
+            outcome: Outcome::SafeStop {
+                reason: String::new(),
+            },
+        };
+        let situation = match Situation::read(state, &self.limits) {
+            Ok(situation) => situation,
+            Err(reason) => {
+                decision.outcome = Outcome::SafeStop {
+                    reason: format!("unusable state: {reason}"),
+                };
+                return decision;
+            }
+        };
+        let fallback_reason = match nominal_step(nominal) {
+            Err(reason) => {
+                decision.nominal_rejected = Some(reason.clone());
+                format!("nominal rejected: {reason}")
+            }
+            Ok(step) => match self.project_step(state, &situation, &step, &mut decision) {
+                Some(filtered) => {
+                    let (verification, command) = verify(
+                        state,
+                        &self.limits,
+                        &situation,
+                        &filtered,
+                        &self.limits_hash,
+                    );
+                    let failures = verification.failures();
+                    decision.verification = verification;
+                    if let Some(command) = command {
+                        decision.outcome = Outcome::Command(command);
+                        return decision;
+                    }
+                    format!("verifier rejected the filtered step: {failures:?}")
+                }
+                None => format!("solver status {:?}", decision.solver.status),
+            },
+        };
+        self.fall_back(state, &situation, fallback_reason, &mut decision);
+        decision
+    }
+
+    /// The tick QP this state and nominal step give, in Clarabel's types, with the settings
+    /// the filter solves it with (for benchmarks of the raw solve); `None` if the state or the
+    /// step is refused before any QP.
+    pub fn tick_qp(
+        &self,
+        state: &FilterState,
+        nominal: &[f64],
+    ) -> Option<(ExportedQp, DefaultSettings<f64>)> {
+        let situation = Situation::read(state, &self.limits).ok()?;
+        let step = nominal_step(nominal).ok()?;
+        let references = [Reference {
+            rotation: situation.commanded.rotation,
+            from_start: Vector3::zeros(),
+            step: Vector3::zeros(),
+        }];
+        let target = Target {
+            position_mm: step.dp() * MM,
+            rotation_mrad: step.dphi() * MM,
+        };
+        let problem = self
+            .builder(state, &situation, &references)
+            .build(&[target]);
+        Some((problem.export(), self.tick_solver.settings()?))
+    }
+
+    /// The chunk QP for this state and chunk, like [`Self::tick_qp`].
+    pub fn chunk_qp(
+        &self,
+        state: &FilterState,
+        nominal: &[Pose],
+    ) -> Option<(ExportedQp, DefaultSettings<f64>)> {
+        let situation = Situation::read(state, &self.limits).ok()?;
+        check_chunk(nominal, &situation).ok()?;
+        let (references, targets) = chunk_references(&situation, nominal);
+        let problem = self.builder(state, &situation, &references).build(&targets);
+        Some((problem.export(), self.chunk_solver.settings()?))
+    }
+
+    /// Runs the tick QP; returns the filtered step if the solver gave a usable one.
+    fn project_step(
+        &mut self,
+        state: &FilterState,
+        situation: &Situation,
+        step: &Step,
+        decision: &mut Decision,
+    ) -> Option<Step> {
+        let references = [Reference {
+            rotation: situation.commanded.rotation,
+            from_start: Vector3::zeros(),
+            step: Vector3::zeros(),
+        }];
+        let target = Target {
+            position_mm: step.dp() * MM,
+            rotation_mrad: step.dphi() * MM,
+        };
+        let builder = self.builder(state, situation, &references);
+        let problem = builder.build(&[target]);
+        let nominal_x = stack(&[target]);
+        let (report, x) = solve_or_pass(&mut self.tick_solver, &problem, nominal_x);
+        decision.solver = report;
+        if !decision.solver.status.usable() {
+            return None;
+        }
+        decision.constraints = step_reports(&problem, &x, 0);
+        let filtered = if decision.solver.status == SolverStatus::NominalFeasible {
+            *step
+        } else {
+            Step {
+                dp_m: [x[0] / MM, x[1] / MM, x[2] / MM],
+                dphi_rad: [x[3] / MM, x[4] / MM, x[5] / MM],
+            }
+        };
+        decision.filtered = Some(filtered);
+        Some(filtered)
+    }
+
+    fn fall_back(
+        &self,
+        state: &FilterState,
+        situation: &Situation,
+        reason: String,
+        decision: &mut Decision,
+    ) {
+        for kind in fallback::order(&self.limits, situation) {
+            let step = fallback::candidate(kind, state, &self.limits, situation);
+            let (verification, command) =
+                verify(state, &self.limits, situation, &step, &self.limits_hash);
+            decision.verification = verification;
+            if let Some(command) = command {
+                decision.fallback = Some(FallbackReport {
+                    used: Some(kind),
+                    reason,
+                });
+                decision.outcome = Outcome::Command(command);
+                return;
+            }
+        }
+        let failures = decision.verification.failures();
+        decision.outcome = Outcome::SafeStop {
+            reason: format!("{reason}; no fallback verified ({failures:?})"),
+        };
+        decision.fallback = Some(FallbackReport { used: None, reason });
+    }
+
+    fn builder<'a>(
+        &'a self,
+        state: &'a FilterState,
+        situation: &'a Situation,
+        references: &'a [Reference],
+    ) -> PathBuilder<'a> {
+        PathBuilder {
+            state,
+            limits: &self.limits,
+            situation,
+            references,
+            weights: self.settings.weights(),
+        }
+    }
+
+    /// Filters a whole chunk of absolute nominal poses against the current state: one sparse
+    /// QP over all steps with per-step limits and speed and acceleration coupling.
+    pub fn chunk(&mut self, state: &FilterState, nominal: &[Pose]) -> ChunkDecision {
+        let mut decision = ChunkDecision {
+            tick: state.tick,
+            limits_hash: self.limits_hash.clone(),
+            nominal_length: nominal.len(),
+            nominal_rejected: None,
+            solver: not_run(),
+            filtered: None,
+            margins: Vec::new(),
+        };
+        let situation = match Situation::read(state, &self.limits) {
+            Ok(situation) => situation,
+            Err(reason) => {
+                decision.nominal_rejected = Some(format!("unusable state: {reason}"));
+                return decision;
+            }
+        };
+        if let Err(reason) = check_chunk(nominal, &situation) {
+            decision.nominal_rejected = Some(reason);
+            return decision;
+        }
+        let (references, targets) = chunk_references(&situation, nominal);
+        let builder = self.builder(state, &situation, &references);
+        let problem = builder.build(&targets);
+        let (report, x) = solve_or_pass(&mut self.chunk_solver, &problem, stack(&targets));
+        decision.solver = report;
+        if !decision.solver.status.usable() {
+            return decision;
+        }
+        decision.margins = (0..nominal.len())
+            .map(|step| StepMargins {
+                step,
+                constraints: step_reports(&problem, &x, step),
+            })
+            .collect();
+        decision.filtered = Some(if decision.solver.status == SolverStatus::NominalFeasible {
+            nominal.to_vec()
+        } else {
+            chunk_poses(&situation, &references, &x)
+        });
+        decision
+    }
+}
+
+fn not_run() -> SolverReport {
+    SolverReport {
+        status: SolverStatus::NotRun,
+        iterations: 0,
+        solve_time_s: 0.0,
+    }
+}
+
+/// The nominal as QP variables (slack zero).
+fn stack(targets: &[Target]) -> Vec<f64> {
+    let mut x = Vec::with_capacity(targets.len() * VARS_PER_STEP);
+    for t in targets {
+        x.extend(t.position_mm.iter());
+        x.extend(t.rotation_mrad.iter());
+        x.push(0.0);
+    }
+    x
+}
+
+/// If the nominal satisfies every row it is the QP's unique optimum (the objective is strictly
+/// convex with its minimum there), so it passes unchanged without a solve.
+fn solve_or_pass(
+    solver: &mut CachedSolver,
+    problem: &ConicProblem,
+    nominal_x: Vec<f64>,
+) -> (SolverReport, Vec<f64>) {
+    if problem.is_feasible(&nominal_x) {
+        return (
+            SolverReport {
+                status: SolverStatus::NominalFeasible,
+                iterations: 0,
+                solve_time_s: 0.0,
+            },
+            nominal_x,
+        );
+    }
+    let result = solver.solve(problem);
+    let usable = result.status.usable() && result.x.iter().all(|v| v.is_finite());
+    let status = if usable || !result.status.usable() {
+        result.status
+    } else {
+        SolverStatus::NumericalError
+    };
+    (
+        SolverReport {
+            status,
+            iterations: result.iterations,
+            solve_time_s: result.solve_time_s,
+        },
+        result.x,
+    )
+}
+
+/// Validates a nominal step's shape and magnitude.
+fn nominal_step(nominal: &[f64]) -> Result<Step, String> {
+    let values: [f64; 6] = nominal
+        .try_into()
+        .map_err(|_| format!("expected 6 values, got {}", nominal.len()))?;
+    if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+        return Err(format!("value {i} is not finite"));
+    }
+    let step = Step::from_array(values);
+    if step.dp().norm() > MAX_NOMINAL_STEP_M {
+        return Err(format!(
+            "translation {:.3} m exceeds {MAX_NOMINAL_STEP_M} m",
+            step.dp().norm()
+        ));
+    }
+    if step.dphi().norm() > std::f64::consts::PI {
+        return Err("rotation exceeds pi".into());
+    }
+    Ok(step)
+}
+
+fn check_chunk(nominal: &[Pose], situation: &Situation) -> Result<(), String> {
+    if nominal.is_empty() || nominal.len() > MAX_CHUNK_LENGTH {
+        return Err(format!(
+            "chunk length {} outside 1..={MAX_CHUNK_LENGTH}",
+            nominal.len()
+        ));
+    }
+    let p0 = situation.commanded.translation.vector;
+    for (k, pose) in nominal.iter().enumerate() {
+        if !pose.is_finite() {
+            return Err(format!("pose {k} is not finite"));
+        }
+        if (Vector3::from(pose.position_m) - p0).norm() > MAX_CHUNK_REACH_M {
+            return Err(format!("pose {k} is more than {MAX_CHUNK_REACH_M} m away"));
+        }
+    }
+    Ok(())
+}
+
+/// Reference orientations: the nominal orientations rate-limited to the angular speed, and the
+/// nominal targets relative to them.
+fn chunk_references(situation: &Situation, nominal: &[Pose]) -> (Vec<Reference>, Vec<Target>) {
+    let max_angle = situation.w_max_rad_s * situation.dt * (1.0 - 1e-3);
+    let start = situation.commanded.rotation;
+    let p0 = situation.commanded.translation.vector;
+    let mut previous = start;
+    let mut references = Vec::with_capacity(nominal.len());
+    let mut targets = Vec::with_capacity(nominal.len());
+    for pose in nominal {
+        let wanted = UnitQuaternion::from_scaled_axis(Vector3::from(pose.rotation_vector_rad));
+        let mut omega = (wanted * previous.inverse()).scaled_axis();
+        let angle = omega.norm();
+        if angle > max_angle {
+            omega *= max_angle / angle;
+        }
+        let rotation = UnitQuaternion::from_scaled_axis(omega) * previous;
+        references.push(Reference {
+            rotation,
+            from_start: (rotation * start.inverse()).scaled_axis(),
+            step: omega,
+        });
+        targets.push(Target {
+            position_mm: (Vector3::from(pose.position_m) - p0) * MM,
+            rotation_mrad: (wanted * rotation.inverse()).scaled_axis() * MM,
+        });
+        previous = rotation;
+    }
+    (references, targets)
+}
+
+fn chunk_poses(situation: &Situation, references: &[Reference], x: &[f64]) -> Vec<Pose> {
+    let p0 = situation.commanded.translation.vector;
+    references
+        .iter()
+        .enumerate()
+        .map(|(k, reference)| {
+            let base = k * VARS_PER_STEP;
+            let position = p0 + Vector3::new(x[base], x[base + 1], x[base + 2]) / MM;
+            let delta = Vector3::new(x[base + 3], x[base + 4], x[base + 5]) / MM;
+            let rotation = UnitQuaternion::from_scaled_axis(delta) * reference.rotation;
+            Pose::from_isometry(&Isometry3::from_parts(
+                Translation3::from(position),
+                rotation,
+            ))
+        })
+        .collect()
+}

@@ -1,0 +1,558 @@
+//! The QP over a path of `N` steps from the last commanded pose. The tick filter is the case
+//! `N = 1`; the chunk filter uses `N = 50`. One formulation serves both, so the two layers
+//! cannot drift apart.
+//!
+//! Units inside the QP are mm, mrad and N so that every variable of a tick is of order one
+//! (equilibration is off for determinism, so the scaling is ours to get right).
+//!
+//! Variables of step `k = 1..N` (7 per step, banded in `k`):
+//! - `x_k` (mm): position offset of step k's pose from the last commanded position `p0`;
+//! - `δ_k` (mrad): rotation of step k's pose away from a reference orientation `R_ref,k`, so the
+//!   pose is `exp(δ_k) R_ref,k`. The tick filter uses `R_ref,1 = R0`, making `δ_1` exactly the
+//!   step's rotation vector; the chunk filter uses the nominal orientations rate-limited to the
+//!   angular speed, so `δ_k` stays small and the first-order rotation below stays accurate;
+//! - `s_k` (N): slack of the soft minimum scanning force.
+//!
+//! With `x_0 = 0`, `δ_0 = 0`, the translation of step k is `x_k - x_{k-1}` and its rotation, to
+//! first order, `ω_k + δ_k - δ_{k-1}` with `ω_k = log(R_ref,k R_ref,k-1ᵀ)`; the steps before the
+//! path are the previous commanded step. Every hard row is tightened by [`TIGHTEN`] so that the
+//! interior-point solution, accurate to ~1e-8, still satisfies the exact limit.
+//!
+//! Recovery: a row the current state already violates (constant term `c < 0` at `x = 0`) is
+//! relaxed to demand an improvement of `min(|c|, reach / 2)` per step, where `reach` is the
+//! most the row can change in one step at the speed limit: the violation must shrink, the QP
+//! stays feasible where one row alone is violated.
+
+use crate::decision::{ConstraintKind, ConstraintReport};
+use crate::limits::Limits;
+use crate::qp::{ConicProblem, INACTIVE_BOUND, Row};
+use crate::situation::Situation;
+use crate::state::FilterState;
+use nalgebra::{UnitQuaternion, Vector3};
+
+/// QP units per SI unit (mm per m, mrad per rad).
+pub(crate) const MM: f64 = 1000.0;
+/// Tightening of every hard row, in the row's QP unit.
+pub(crate) const TIGHTEN: f64 = 1.0e-6;
+/// Tilt tightening covering the first-order rotation of the axis: for a rotation of angle
+/// `φ <= w_max dt` the direction of `z + φ × z` is off by at most `φ - atan φ <= φ³/3`.
+const TILT_TIGHTEN_RAD: f64 = 2.0e-5;
+/// Variables per step.
+pub(crate) const VARS_PER_STEP: usize = 7;
+
+/// Weights of the tracking objective.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Weights {
+    /// Per mm² of position error.
+    pub(crate) position: f64,
+    /// Per mrad² of rotation error.
+    pub(crate) rotation: f64,
+    /// Per N² of scanning-force slack.
+    pub(crate) slack: f64,
+}
+
+/// Reference orientation of one path step.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Reference {
+    /// `R_ref,k`.
+    pub(crate) rotation: UnitQuaternion<f64>,
+    /// `log(R_ref,k R0ᵀ)`, rad.
+    pub(crate) from_start: Vector3<f64>,
+    /// `log(R_ref,k R_ref,k-1ᵀ)`, rad.
+    pub(crate) step: Vector3<f64>,
+}
+
+/// Nominal target of one step in QP units: position offset (mm) and rotation away from the
+/// reference (mrad).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Target {
+    pub(crate) position_mm: Vector3<f64>,
+    pub(crate) rotation_mrad: Vector3<f64>,
+}
+
+/// `constant + Σ coef·x[col]`: the slack of a row, which must be `>= 0` (or lie in a cone).
+#[derive(Clone, Debug, Default)]
+struct Affine {
+    terms: Vec<(usize, f64)>,
+    constant: f64,
+}
+
+impl Affine {
+    fn constant(value: f64) -> Self {
+        Self {
+            terms: Vec::new(),
+            constant: value,
+        }
+    }
+
+    fn plus_term(mut self, col: usize, coef: f64) -> Self {
+        self.terms.push((col, coef));
+        self
+    }
+
+    fn plus(mut self, other: &Affine, scale: f64) -> Self {
+        self.terms
+            .extend(other.terms.iter().map(|(c, v)| (*c, v * scale)));
+        self.constant += other.constant * scale;
+        self
+    }
+
+    fn plus_constant(mut self, value: f64) -> Self {
+        self.constant += value;
+        self
+    }
+
+    /// Clarabel's `s = b - A x`: the slack equals this expression.
+    fn row(&self) -> Row {
+        let mut row = Row::with_bound(self.constant);
+        for (col, coef) in &self.terms {
+            row.add(*col, -coef);
+        }
+        row
+    }
+}
+
+/// A 3-vector of affine expressions.
+type Affine3 = [Affine; 3];
+
+fn dot(v: &Vector3<f64>, e: &Affine3) -> Affine {
+    (0..3).fold(Affine::default(), |acc, i| acc.plus(&e[i], v[i]))
+}
+
+fn sub3(a: &Affine3, b: &Affine3) -> Affine3 {
+    [0, 1, 2].map(|i| a[i].clone().plus(&b[i], -1.0))
+}
+
+/// Relaxes a violated row's constant: demand at most `reach / 2` of improvement per step.
+fn relax(constant: f64, reach: f64) -> f64 {
+    if constant < 0.0 {
+        constant.max(-0.5 * reach)
+    } else {
+        constant
+    }
+}
+
+fn col_x(k: usize, i: usize) -> usize {
+    (k - 1) * VARS_PER_STEP + i
+}
+
+fn col_delta(k: usize, i: usize) -> usize {
+    (k - 1) * VARS_PER_STEP + 3 + i
+}
+
+fn col_slack(k: usize) -> usize {
+    (k - 1) * VARS_PER_STEP + 6
+}
+
+/// Builds the path QP.
+pub(crate) struct PathBuilder<'a> {
+    pub(crate) state: &'a FilterState,
+    pub(crate) limits: &'a Limits,
+    pub(crate) situation: &'a Situation,
+    pub(crate) references: &'a [Reference],
+    pub(crate) weights: Weights,
+}
+
+impl PathBuilder<'_> {
+    /// Position offset `x_k` (mm) as expressions; `x_0 = 0`.
+    fn position(&self, k: usize) -> Affine3 {
+        [0, 1, 2].map(|i| {
+            if k == 0 {
+                Affine::default()
+            } else {
+                Affine::default().plus_term(col_x(k, i), 1.0)
+            }
+        })
+    }
+
+    /// Translation of step k (mm); step 0 is the previous commanded step.
+    fn translation_step(&self, k: usize) -> Affine3 {
+        if k == 0 {
+            let dp = self.state.previous_step.dp();
+            return [0, 1, 2].map(|i| Affine::constant(dp[i] * MM));
+        }
+        sub3(&self.position(k), &self.position(k - 1))
+    }
+
+    /// Rotation of step k (mrad, first order); step 0 is the previous commanded step.
+    fn rotation_step(&self, k: usize) -> Affine3 {
+        if k == 0 {
+            let dphi = self.state.previous_step.dphi();
+            return [0, 1, 2].map(|i| Affine::constant(dphi[i] * MM));
+        }
+        let omega = self.references[k - 1].step;
+        [0, 1, 2].map(|i| {
+            let e = Affine::constant(omega[i] * MM).plus_term(col_delta(k, i), 1.0);
+            if k > 1 {
+                e.plus_term(col_delta(k - 1, i), -1.0)
+            } else {
+                e
+            }
+        })
+    }
+
+    fn near_at(&self, k: usize) -> bool {
+        let s = self.situation;
+        let travelled = self.limits.speed.free_m_s * s.dt * k as f64;
+        s.in_contact
+            || s.distance_m
+                .is_none_or(|d| d - travelled <= self.limits.speed.near_distance_m)
+    }
+
+    /// Builds the problem for nominal targets (one per reference).
+    pub(crate) fn build(&self, targets: &[Target]) -> ConicProblem {
+        let steps = self.references.len();
+        let mut problem = ConicProblem::new(steps * VARS_PER_STEP);
+        for (index, target) in targets.iter().enumerate() {
+            let k = index + 1;
+            for i in 0..3 {
+                problem.track(col_x(k, i), self.weights.position, target.position_mm[i]);
+                problem.track(
+                    col_delta(k, i),
+                    self.weights.rotation,
+                    target.rotation_mrad[i],
+                );
+            }
+            problem.track(col_slack(k), self.weights.slack, 0.0);
+        }
+        for k in 1..=steps {
+            self.add_step(&mut problem, k);
+        }
+        problem
+    }
+
+    fn add_step(&self, problem: &mut ConicProblem, k: usize) {
+        let s = self.situation;
+        let l = self.limits;
+        let dt = s.dt;
+        let step_index = k - 1;
+        let v_dt = s.speed_limit_ahead(l, k) * dt * MM;
+        let w_dt = s.w_max_rad_s * dt * MM;
+        let near = self.near_at(k);
+        let position = self.position(k);
+
+        // Speed: (v dt, x_k - x_{k-1}) ∈ SOC, i.e. |dp_k| <= v_max dt.
+        cone(
+            problem,
+            ConstraintKind::Speed,
+            step_index,
+            true,
+            v_dt - TIGHTEN,
+            &self.translation_step(k),
+        );
+        // Angular speed: (w dt, ω_k + δ_k - δ_{k-1}) ∈ SOC, i.e. |dphi_k| <= w_max dt.
+        cone(
+            problem,
+            ConstraintKind::AngularSpeed,
+            step_index,
+            true,
+            w_dt - TIGHTEN,
+            &self.rotation_step(k),
+        );
+        // Acceleration: (a dt², dp_k - dp_{k-1}) ∈ SOC, i.e. |dp_k - dp_{k-1}| <= a_max dt².
+        let a_dt2 = l.acceleration.linear_m_s2 * dt * dt * MM;
+        let accel = sub3(&self.translation_step(k), &self.translation_step(k - 1));
+        cone(
+            problem,
+            ConstraintKind::Acceleration,
+            step_index,
+            true,
+            a_dt2 - TIGHTEN,
+            &accel,
+        );
+        // Angular acceleration: |dphi_k - dphi_{k-1}| <= alpha_max dt².
+        let alpha_dt2 = l.acceleration.angular_rad_s2 * dt * dt * MM;
+        let angular_accel = sub3(&self.rotation_step(k), &self.rotation_step(k - 1));
+        cone(
+            problem,
+            ConstraintKind::AngularAcceleration,
+            step_index,
+            true,
+            alpha_dt2 - TIGHTEN,
+            &angular_accel,
+        );
+
+        // Into tissue near the skin: -n·dp_k <= v_into dt  <=>  v_into dt + n·dp_k >= 0.
+        let into = dot(&s.normal, &self.translation_step(k)).plus_constant(if near {
+            l.speed.into_tissue_m_s * dt * MM - TIGHTEN
+        } else {
+            INACTIVE_BOUND
+        });
+        problem.linear(ConstraintKind::IntoTissue, step_index, near, into.row());
+
+        self.add_workspace(problem, k, v_dt);
+        self.add_barriers(problem, k, near, v_dt);
+        self.add_contact(problem, k, &position, v_dt);
+        self.add_tilt(problem, k, w_dt);
+        self.add_joints(problem, k, v_dt, w_dt);
+    }
+
+    /// Workspace: `e_i·(p0 + x_k) <= max_i`, `e_i·(p0 + x_k) >= min_i`, `n̂·(p0 + x_k) <= h`,
+    /// each in barrier form so that the probe can always brake before the wall.
+    fn add_workspace(&self, problem: &mut ConicProblem, k: usize, v_dt: f64) {
+        let w = &self.limits.workspace;
+        let p0 = self.situation.commanded.translation.vector * MM;
+        let gamma = self.gamma_translation();
+        let reach = v_dt * k as f64;
+        let mut walls: Vec<(Vector3<f64>, f64)> = Vec::new();
+        for axis in 0..3 {
+            let mut e = Vector3::zeros();
+            e[axis] = 1.0;
+            // margin (max - p0) - e·x_k
+            walls.push((-e, w.max_m[axis] * MM - p0[axis]));
+            // margin (p0 - min) + e·x_k
+            walls.push((e, p0[axis] - w.min_m[axis] * MM));
+        }
+        for plane in &w.keep_in {
+            let normal = Vector3::from(plane.normal).normalize();
+            // margin (h - n̂·p0) - n̂·x_k
+            walls.push((-normal, plane.offset_m * MM - normal.dot(&p0)));
+        }
+        for (direction, margin) in walls {
+            let change = |j: usize| dot(&direction, &self.position(j));
+            let row = self.barrier(k, margin, margin, &change, reach, gamma);
+            problem.linear(ConstraintKind::Workspace, k - 1, true, row.row());
+        }
+    }
+
+    /// Discrete barrier `h_k >= (1 - γ) h_{k-1}` on a margin `h` whose value at step k >= 1
+    /// is `h_const + c_k(x)` (`c_k` affine in the step's variables), with `h_0` the measured
+    /// margin:
+    /// - k = 1: `h_const - (1 - γ) h_0 + c_1(x) >= 0`;
+    /// - k > 1: `γ h_const + c_k(x) - (1 - γ) c_{k-1}(x) >= 0`.
+    ///
+    /// It lets a margin shrink by at most the fraction γ per tick, so the limit is approached
+    /// geometrically and never crossed, and the approach speed falls with the margin.
+    fn barrier(
+        &self,
+        k: usize,
+        h_const: f64,
+        h_0: f64,
+        change: &dyn Fn(usize) -> Affine,
+        reach: f64,
+        gamma: f64,
+    ) -> Affine {
+        if k == 1 {
+            Affine::constant(relax(h_const - (1.0 - gamma) * h_0, reach) - TIGHTEN)
+                .plus(&change(1), 1.0)
+        } else {
+            Affine::constant(relax(gamma * h_const, reach) - TIGHTEN)
+                .plus(&change(k), 1.0)
+                .plus(&change(k - 1), -(1.0 - gamma))
+        }
+    }
+
+    /// Barrier rate for margins moved by translation. A barrier lets the step toward the limit
+    /// shrink by the fraction γ per tick; starting from the speed cap `v dt` that is a change
+    /// of `γ v dt`, which the acceleration limit `a dt²` must allow: `γ <= a dt / v`.
+    fn gamma_translation(&self) -> f64 {
+        let l = self.limits;
+        let ratio = l.acceleration.linear_m_s2 * self.situation.dt / l.speed.free_m_s;
+        l.barrier.gamma.min(0.9 * ratio)
+    }
+
+    /// Barrier rate for margins moved by rotation (and joints, moved by both): `γ <= α dt / w`.
+    fn gamma_rotation(&self) -> f64 {
+        let l = self.limits;
+        let ratio = l.acceleration.angular_rad_s2 * self.situation.dt / l.speed.angular_rad_s;
+        self.gamma_translation().min(0.9 * ratio)
+    }
+
+    fn add_barriers(&self, problem: &mut ConicProblem, k: usize, near: bool, v_dt: f64) {
+        let s = self.situation;
+        let l = self.limits;
+        let n = s.normal;
+        // Surface depth: margin h = (d + n·x) + D_max (mm), a = n.
+        let (applies, h) = match s.distance_m {
+            Some(d) => (true, (d + l.workspace.max_indentation_m) * MM),
+            None => (false, INACTIVE_BOUND),
+        };
+        let gamma = self.gamma_translation();
+        let along_normal = |scale: f64| move |j: usize| dot(&(n * scale), &self.position(j));
+        let depth = self.barrier(k, h, h, &along_normal(1.0), v_dt, gamma);
+        problem.linear(ConstraintKind::SurfaceDepth, k - 1, applies, depth.row());
+        // Contact force with stiffness K ∈ {k_lo, k_hi}: predicted normal force at step k is
+        // F_k = F_meas + K (-n·(lag + x_k)), margin h = F_max - F_k (N), so
+        // h_const = F_max - F_meas + K n·lag, a = K n (N per mm), h_0 = F_max - F_meas.
+        let lag_along_normal = n.dot(&s.lag_m);
+        for stiffness in [
+            self.state.stiffness.lower_n_m,
+            self.state.stiffness.upper_n_m,
+        ] {
+            let k_mm = stiffness / MM;
+            let h_0 = if near {
+                l.force.hard_max_n - s.normal_force_n
+            } else {
+                INACTIVE_BOUND
+            };
+            let h_const = h_0 + stiffness * lag_along_normal;
+            let row = self.barrier(k, h_const, h_0, &along_normal(k_mm), k_mm * v_dt, gamma);
+            problem.linear(ConstraintKind::ContactForce, k - 1, near, row.row());
+        }
+    }
+
+    /// Soft minimum force and the lateral-force cones.
+    fn add_contact(&self, problem: &mut ConicProblem, k: usize, position: &Affine3, v_dt: f64) {
+        let s = self.situation;
+        let l = self.limits;
+        let n = s.normal;
+        let scanning = self.state.scanning;
+        let lag_along_normal = n.dot(&s.lag_m);
+        let (t1, t2) = s.tangent_basis();
+        for stiffness in [
+            self.state.stiffness.lower_n_m,
+            self.state.stiffness.upper_n_m,
+        ] {
+            let k_mm = stiffness / MM;
+            // Scanning force: F_k + s_k >= F_min with F_k = F_meas - K n·lag - K n·x_k:
+            // (F_meas - K n·lag - F_min) - K n·x_k + s_k >= 0 (soft: s_k is penalised).
+            let constant = if scanning {
+                s.normal_force_n - stiffness * lag_along_normal - l.force.scan_min_n
+            } else {
+                INACTIVE_BOUND
+            };
+            let row = Affine::constant(constant)
+                .plus(&dot(&(n * k_mm), position), -1.0)
+                .plus_term(col_slack(k), 1.0);
+            problem.linear(ConstraintKind::ScanForce, k - 1, scanning, row.row());
+
+            // Lateral force: (F_lat_max, t_j·(F_t - K (lag + x_k))) ∈ SOC for j = 1, 2.
+            let lateral_now = s.lateral_force_n - (s.lag_m - n * lag_along_normal) * stiffness;
+            let current = Vector3::new(0.0, t1.dot(&lateral_now), t2.dot(&lateral_now)).norm();
+            let radius = if s.in_contact {
+                l.force
+                    .lateral_max_n
+                    .max(current - 0.5 * k_mm * v_dt * k as f64)
+                    - TIGHTEN
+            } else {
+                INACTIVE_BOUND
+            };
+            let components = [t1, t2].map(|t| {
+                Affine::constant(t.dot(&lateral_now)).plus(&dot(&(t * k_mm), position), -1.0)
+            });
+            let mut rows = vec![Row::with_bound(radius)];
+            rows.extend(components.iter().map(Affine::row));
+            problem.cone(ConstraintKind::LateralForce, k - 1, s.in_contact, rows);
+        }
+        // Slack is non-negative: s_k >= 0. A bound on the slack, not a limit: never reported.
+        problem.linear(
+            ConstraintKind::ScanForce,
+            k - 1,
+            false,
+            Affine::default().plus_term(col_slack(k), 1.0).row(),
+        );
+    }
+
+    /// Tilt: with `z' = z + δ × z` (z the reference pose's probe axis, δ in rad) and `e1, e2`
+    /// completing the reference axis `r`, `(tan θ r·z', e1·z', e2·z') ∈ SOC` says the angle of
+    /// `z'` from `r` is at most θ. Using `r·(δ×z) = δ·(z×r)`, every coordinate is affine in δ.
+    fn add_tilt(&self, problem: &mut ConicProblem, k: usize, w_dt: f64) {
+        let s = self.situation;
+        let r = s.reference_axis;
+        let (e1, e2) = crate::geometry::orthonormal_complement(&r);
+        let tilt_qp = self.limits.tilt_max_rad() - TILT_TIGHTEN_RAD;
+        let tilt_now = crate::geometry::angle_between(&s.probe_axis(), &r);
+        let tilt = if tilt_now > tilt_qp {
+            tilt_qp
+                .max(tilt_now - 0.5 * k as f64 * w_dt / MM)
+                .min(88f64.to_radians())
+        } else {
+            // Barrier on the angle: the remaining margin shrinks by at most the fraction γ per
+            // tick, θ_k <= θ_max - (1 - γ)^k (θ_max - θ_now), so the rotation can always brake.
+            let remaining = (1.0 - self.gamma_rotation()).powi(k as i32);
+            tilt_qp - remaining * (tilt_qp - tilt_now)
+        };
+        let z = self.references[k - 1].rotation * Vector3::z();
+        let delta = |coefs: Vector3<f64>| -> Affine {
+            (0..3).fold(Affine::default(), |acc, i| {
+                acc.plus_term(col_delta(k, i), coefs[i] / MM)
+            })
+        };
+        let tan = tilt.tan();
+        // The axis coordinate carries the tightening like every hard row.
+        let axial = delta(z.cross(&r) * tan).plus_constant(tan * r.dot(&z) - TIGHTEN);
+        let first = delta(z.cross(&e1)).plus_constant(e1.dot(&z));
+        let second = delta(z.cross(&e2)).plus_constant(e2.dot(&z));
+        problem.cone(
+            ConstraintKind::Tilt,
+            k - 1,
+            true,
+            vec![axial.row(), first.row(), second.row()],
+        );
+    }
+
+    /// Joints: `q_k = q0 + J⁻¹ [x_k; φ_ref,k + δ_k]` (SI) within `[q_lo + m, q_hi - m]`, in
+    /// barrier form (rate for rotation, the slower of the two).
+    fn add_joints(&self, problem: &mut ConicProblem, k: usize, v_dt: f64, w_dt: f64) {
+        let s = self.situation;
+        let gamma = self.gamma_rotation();
+        for joint in 0..6 {
+            let inv = s.jacobian_inverse.row(joint);
+            // Joint offset of step j from q0, rad: the row of J⁻¹ times the step's twist.
+            let offset = |j: usize| -> Affine {
+                let position = self.position(j);
+                let from_start = self.references[j - 1].from_start;
+                (0..3).fold(Affine::default(), |acc, i| {
+                    acc.plus(&position[i], inv[i] / MM)
+                        .plus_term(col_delta(j, i), inv[3 + i] / MM)
+                        .plus_constant(inv[3 + i] * from_start[i])
+                })
+            };
+            let reach = k as f64
+                * ((inv[0].powi(2) + inv[1].powi(2) + inv[2].powi(2)).sqrt() * v_dt
+                    + (inv[3].powi(2) + inv[4].powi(2) + inv[5].powi(2)).sqrt() * w_dt)
+                / MM;
+            let upper_margin = s.q_upper[joint] - s.q[joint];
+            let lower_margin = s.q[joint] - s.q_lower[joint];
+            // upper margin (q_hi - m - q0) - offset, lower margin (q0 - q_lo - m) + offset
+            let up = |j: usize| Affine::default().plus(&offset(j), -1.0);
+            let upper = self.barrier(k, upper_margin, upper_margin, &up, reach, gamma);
+            problem.linear(ConstraintKind::Joints, k - 1, true, upper.row());
+            let lower = self.barrier(k, lower_margin, lower_margin, &offset, reach, gamma);
+            problem.linear(ConstraintKind::Joints, k - 1, true, lower.row());
+        }
+    }
+}
+
+/// Adds `(radius, e) ∈ SOC`.
+fn cone(
+    problem: &mut ConicProblem,
+    kind: ConstraintKind,
+    step: usize,
+    applies: bool,
+    radius: f64,
+    e: &Affine3,
+) {
+    let mut rows = vec![Row::with_bound(radius)];
+    rows.extend(e.iter().map(Affine::row));
+    problem.cone(kind, step, applies, rows);
+}
+
+/// Margins per constraint family of one path step at `x`.
+pub(crate) fn step_reports(
+    problem: &ConicProblem,
+    x: &[f64],
+    step: usize,
+) -> Vec<ConstraintReport> {
+    let mut reports: Vec<ConstraintReport> = Vec::new();
+    for block in problem
+        .blocks
+        .iter()
+        .filter(|b| b.step == step && b.applies)
+    {
+        let margin = block.margin(x);
+        match reports.iter_mut().find(|r| r.kind == block.kind) {
+            Some(report) => report.margin = report.margin.min(margin),
+            None => reports.push(ConstraintReport {
+                kind: block.kind,
+                margin,
+                active: false,
+            }),
+        }
+    }
+    for report in &mut reports {
+        report.active = report.margin <= 1e-6;
+    }
+    reports.sort_by_key(|r| r.kind);
+    reports
+}

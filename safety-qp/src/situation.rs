@@ -1,0 +1,180 @@
+//! The physical reading of a [`FilterState`]: skin normal, surface distance, contact, which
+//! speed limits apply, Jacobian conditioning. Both the QP and the verifier start from this
+//! reading of the sensors; the verifier's independence is from the QP's formulation
+//! (matrices, linearisations, barriers, tightening), not from the state it is given.
+
+use crate::geometry::probe_axis;
+use crate::limits::Limits;
+use crate::state::FilterState;
+use crate::surface::{BodySurface, SurfaceError};
+use nalgebra::{Isometry3, Matrix6, Vector3, Vector6};
+
+/// Jacobians whose condition number exceeds this are treated as singular.
+const SINGULAR_CONDITION: f64 = 1.0e9;
+
+/// Derived quantities for one tick.
+#[derive(Clone, Debug)]
+pub(crate) struct Situation {
+    /// Tick period, s.
+    pub(crate) dt: f64,
+    /// Last commanded pose.
+    pub(crate) commanded: Isometry3<f64>,
+    /// Commanded minus measured position, m (tracking lag).
+    pub(crate) lag_m: Vector3<f64>,
+    /// Outward unit skin normal.
+    pub(crate) normal: Vector3<f64>,
+    /// Reference axis for tilt: the inward normal.
+    pub(crate) reference_axis: Vector3<f64>,
+    /// Registered surface, validated.
+    pub(crate) surface: Option<BodySurface>,
+    /// Signed distance of the commanded position from the skin, m, when a surface is known.
+    pub(crate) distance_m: Option<f64>,
+    /// Measured force along the outward normal (compressive contact force), N.
+    pub(crate) normal_force_n: f64,
+    /// Measured force in the skin's tangent plane, N.
+    pub(crate) lateral_force_n: Vector3<f64>,
+    /// Whether the probe touches the skin (by force or by geometry).
+    pub(crate) in_contact: bool,
+    /// Whether near-skin speed limits apply now.
+    pub(crate) near: bool,
+    /// Singularity speed scale in (0, 1].
+    pub(crate) speed_scale: f64,
+    /// Translation speed limit this tick, m/s.
+    pub(crate) v_max_m_s: f64,
+    /// Angular speed limit this tick, rad/s.
+    pub(crate) w_max_rad_s: f64,
+    /// Joint positions, rad.
+    pub(crate) q: Vector6<f64>,
+    /// Jacobian.
+    pub(crate) jacobian: Matrix6<f64>,
+    /// Its inverse (present because singular states are refused).
+    pub(crate) jacobian_inverse: Matrix6<f64>,
+    /// Joint limits shrunk by the margin, rad.
+    pub(crate) q_lower: Vector6<f64>,
+    /// Joint limits shrunk by the margin, rad.
+    pub(crate) q_upper: Vector6<f64>,
+}
+
+impl Situation {
+    /// Reads the state. Errors are states that can yield no motion at all.
+    pub(crate) fn read(state: &FilterState, limits: &Limits) -> Result<Self, String> {
+        if let Some(defect) = state.defect() {
+            return Err(defect);
+        }
+        let commanded = state.commanded_pose.to_isometry();
+        let measured = state.measured_pose.to_isometry();
+        let surface = match &state.surface {
+            Some(spec) => Some(
+                BodySurface::from_spec(spec).map_err(|SurfaceError(e)| format!("surface: {e}"))?,
+            ),
+            None => None,
+        };
+        let position = commanded.translation.vector;
+        let query = surface.as_ref().map(|s| s.query(&position));
+        let normal = match (state.contact_normal, query) {
+            (Some(n), _) => Vector3::from(n).normalize(),
+            (None, Some(q)) => q.normal,
+            (None, None) => Vector3::z(),
+        };
+        let force = Vector3::from(state.measured_wrench.force_n);
+        let normal_force_n = force.dot(&normal);
+        let lateral_force_n = force - normal * normal_force_n;
+        let distance_m = query.map(|q| q.distance_m);
+        let dt = state.tick_period_s;
+        let in_contact = normal_force_n >= limits.force.contact_threshold_n
+            || distance_m.is_some_and(|d| d <= 0.0);
+        // Near when touching, when the skin's position is unknown, or when one free-space step
+        // could bring the probe within the near distance (distance is 1-Lipschitz in position).
+        let near = in_contact
+            || distance_m
+                .is_none_or(|d| d - limits.speed.free_m_s * dt <= limits.speed.near_distance_m);
+
+        let j = &state.joints;
+        let jacobian = Matrix6::from_fn(|r, c| j.jacobian[r][c]);
+        let singular_values = jacobian.singular_values();
+        let smallest = singular_values.min();
+        let condition = if smallest > 0.0 {
+            singular_values.max() / smallest
+        } else {
+            f64::INFINITY
+        };
+        if !(condition.is_finite() && condition < SINGULAR_CONDITION) {
+            return Err(format!(
+                "Jacobian is singular (condition number {condition:.3e})"
+            ));
+        }
+        let jacobian_inverse = jacobian.try_inverse().ok_or("Jacobian is not invertible")?;
+        let jl = &limits.joints;
+        let speed_scale = if condition <= jl.slow_condition {
+            1.0
+        } else {
+            let t = ((condition - jl.slow_condition) / (jl.stop_condition - jl.slow_condition))
+                .min(1.0);
+            1.0 - (1.0 - jl.min_speed_scale) * t
+        };
+        let v_base = translation_speed_limit(limits, in_contact, distance_m, dt);
+        Ok(Self {
+            dt,
+            commanded,
+            lag_m: position - measured.translation.vector,
+            normal,
+            reference_axis: -normal,
+            surface,
+            distance_m,
+            normal_force_n,
+            lateral_force_n,
+            in_contact,
+            near,
+            speed_scale,
+            v_max_m_s: v_base * speed_scale,
+            w_max_rad_s: limits.speed.angular_rad_s * speed_scale,
+            q: Vector6::from(j.positions_rad),
+            jacobian,
+            jacobian_inverse,
+            q_lower: Vector6::from(j.lower_rad).add_scalar(jl.margin_rad),
+            q_upper: Vector6::from(j.upper_rad).add_scalar(-jl.margin_rad),
+        })
+    }
+
+    /// Translation speed limit for a step `k` ticks ahead (1 = this tick), m/s, before the
+    /// singularity scale: see [`translation_speed_limit`].
+    pub(crate) fn speed_limit_ahead(&self, limits: &Limits, k: usize) -> f64 {
+        let travelled = limits.speed.free_m_s * self.dt * (k.saturating_sub(1)) as f64;
+        let distance = self.distance_m.map(|d| d - travelled);
+        translation_speed_limit(limits, self.in_contact, distance, self.dt) * self.speed_scale
+    }
+
+    /// Current probe axis (commanded pose).
+    pub(crate) fn probe_axis(&self) -> Vector3<f64> {
+        probe_axis(&self.commanded)
+    }
+
+    /// Tangent-plane basis of the skin at the contact.
+    pub(crate) fn tangent_basis(&self) -> (Vector3<f64>, Vector3<f64>) {
+        crate::geometry::orthonormal_complement(&self.normal)
+    }
+}
+
+/// Translation speed limit at a commanded position `distance_m` from the skin, m/s.
+///
+/// `v = v_near` in contact, with no registered surface, or when the closest the probe can
+/// come during one free-space step, `d - v_free dt`, is within `near_distance`; beyond that
+/// it ramps linearly to `v_free` over `near_ramp`. Distance is 1-Lipschitz in position, so the
+/// whole step stays at least `d - v_free dt` from the skin, and the ramp makes the required
+/// slow-down per tick `(v_free - v_near) / ramp * |dp|`, well inside `a_max dt`.
+pub(crate) fn translation_speed_limit(
+    limits: &Limits,
+    in_contact: bool,
+    distance_m: Option<f64>,
+    dt: f64,
+) -> f64 {
+    let s = &limits.speed;
+    match distance_m {
+        Some(d) if !in_contact => {
+            let closest = d - s.free_m_s * dt;
+            let ramp = ((closest - s.near_distance_m) / s.near_ramp_m).clamp(0.0, 1.0);
+            s.near_m_s + (s.free_m_s - s.near_m_s) * ramp
+        }
+        _ => s.near_m_s,
+    }
+}

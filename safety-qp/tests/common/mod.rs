@@ -1,0 +1,203 @@
+//! Scenario builders shared by the integration tests: a probe above (or on) a flat skin.
+#![allow(dead_code)]
+
+use nalgebra::{Matrix6, UnitQuaternion, Vector3, Vector6};
+use safety_qp::{
+    FilterState, JointState, Limits, Pose, Step, StiffnessBounds, SurfaceSpec, Wrench,
+};
+
+/// Tolerance of the oracle's limit checks.
+pub const EPS: f64 = 1e-12;
+
+/// Height of the flat test skin in the base frame, m.
+pub const SKIN_Z: f64 = 0.20;
+/// 15 Hz.
+pub const DT: f64 = 1.0 / 15.0;
+
+/// A probe at `position`, pointing straight down (rotation of pi about x), at rest, with an
+/// identity Jacobian, mid-range joints and a flat height-map skin at `SKIN_Z`.
+pub fn probe_at(position: [f64; 3]) -> FilterState {
+    let pose = Pose {
+        position_m: position,
+        rotation_vector_rad: [std::f64::consts::PI, 0.0, 0.0],
+    };
+    let mut jacobian = [[0.0; 6]; 6];
+    for (i, row) in jacobian.iter_mut().enumerate() {
+        row[i] = 1.0;
+    }
+    FilterState {
+        tick: 7,
+        tick_period_s: DT,
+        commanded_pose: pose,
+        previous_step: Step::default(),
+        measured_pose: pose,
+        measured_wrench: Wrench::default(),
+        measurement_age_s: 0.002,
+        joints: JointState {
+            positions_rad: [0.0; 6],
+            jacobian,
+            lower_rad: [-3.0; 6],
+            upper_rad: [3.0; 6],
+        },
+        contact_normal: None,
+        stiffness: StiffnessBounds::default(),
+        surface: Some(flat_skin()),
+        scanning: false,
+    }
+}
+
+/// The flat skin as a height map.
+pub fn flat_skin() -> SurfaceSpec {
+    SurfaceSpec::HeightMap {
+        origin_m: [-1.0, -1.0],
+        spacing_m: 0.25,
+        nx: 9,
+        ny: 9,
+        heights_m: vec![SKIN_Z; 81],
+    }
+}
+
+/// A probe pressed `depth` m into the skin with the normal force the spring gives.
+pub fn pressed(depth: f64, force_n: f64) -> FilterState {
+    let mut state = probe_at([0.0, 0.0, SKIN_Z - depth]);
+    state.measured_wrench.force_n = [0.0, 0.0, force_n];
+    state
+}
+
+/// Margins the oracle computes for a command, by limit name; negative means violated.
+#[derive(Debug)]
+pub struct OracleMargins(pub Vec<(&'static str, f64, f64)>);
+
+impl OracleMargins {
+    /// Names of the limits the command violates.
+    pub fn violated(&self) -> Vec<&'static str> {
+        self.0
+            .iter()
+            .filter(|(_, _, after)| *after < -EPS)
+            .map(|(n, _, _)| *n)
+            .collect()
+    }
+}
+
+/// Recomputes every limit for `step` from the state (flat skin at SKIN_Z or none), returning
+/// (name, margin before, margin after).
+pub fn oracle(state: &FilterState, limits: &Limits, step: &Step) -> OracleMargins {
+    let l = limits;
+    let dt = state.tick_period_s;
+    let p = Vector3::from(state.commanded_pose.position_m);
+    let dp = step.dp();
+    let dphi = step.dphi();
+    let p_new = p + dp;
+    let rot =
+        UnitQuaternion::from_scaled_axis(Vector3::from(state.commanded_pose.rotation_vector_rad));
+    let rot_new = UnitQuaternion::from_scaled_axis(dphi) * rot;
+    let normal = state
+        .contact_normal
+        .map(|n| Vector3::from(n).normalize())
+        .unwrap_or_else(Vector3::z);
+    let force = Vector3::from(state.measured_wrench.force_n);
+    let f_n = force.dot(&normal);
+    let f_t = force - normal * f_n;
+    let distance = state.surface.as_ref().map(|_| (p.z - SKIN_Z) * normal.z);
+    let distance_new = state
+        .surface
+        .as_ref()
+        .map(|_| (p_new.z - SKIN_Z) * normal.z);
+    let contact = f_n >= l.force.contact_threshold_n || distance.is_some_and(|d| d <= 0.0);
+    let near =
+        contact || distance.is_none_or(|d| d - l.speed.free_m_s * dt <= l.speed.near_distance_m);
+    let v_max = match distance {
+        Some(d) if !contact => {
+            let ramp = ((d - l.speed.free_m_s * dt - l.speed.near_distance_m)
+                / l.speed.near_ramp_m)
+                .clamp(0.0, 1.0);
+            l.speed.near_m_s + (l.speed.free_m_s - l.speed.near_m_s) * ramp
+        }
+        _ => l.speed.near_m_s,
+    };
+    let prev = &state.previous_step;
+    let mut m: Vec<(&'static str, f64, f64)> = vec![
+        ("speed", 0.0, v_max * dt - dp.norm()),
+        (
+            "angular_speed",
+            0.0,
+            l.speed.angular_rad_s * dt - dphi.norm(),
+        ),
+        (
+            "acceleration",
+            0.0,
+            l.acceleration.linear_m_s2 * dt * dt - (dp - prev.dp()).norm(),
+        ),
+        (
+            "angular_acceleration",
+            0.0,
+            l.acceleration.angular_rad_s2 * dt * dt - (dphi - prev.dphi()).norm(),
+        ),
+    ];
+    if near {
+        m.push((
+            "into_tissue",
+            0.0,
+            l.speed.into_tissue_m_s * dt + normal.dot(&dp),
+        ));
+    }
+    let box_margin = |q: &Vector3<f64>| {
+        (0..3)
+            .map(|i| (l.workspace.max_m[i] - q[i]).min(q[i] - l.workspace.min_m[i]))
+            .fold(f64::INFINITY, f64::min)
+    };
+    m.push(("workspace", box_margin(&p), box_margin(&p_new)));
+    if let (Some(d), Some(d_new)) = (distance, distance_new) {
+        m.push((
+            "depth",
+            d + l.workspace.max_indentation_m,
+            d_new + l.workspace.max_indentation_m,
+        ));
+    }
+    let p_meas = Vector3::from(state.measured_pose.position_m);
+    let disp = p_new - p_meas;
+    let ks = [state.stiffness.lower_n_m, state.stiffness.upper_n_m];
+    if near {
+        let worst = ks
+            .iter()
+            .map(|k| f_n + k * (-normal.dot(&disp)))
+            .fold(f64::NEG_INFINITY, f64::max);
+        m.push((
+            "force",
+            l.force.hard_max_n - f_n,
+            l.force.hard_max_n - worst,
+        ));
+    }
+    if contact {
+        let tangential = disp - normal * normal.dot(&disp);
+        let worst = ks
+            .iter()
+            .map(|k| (f_t - tangential * *k).norm())
+            .fold(0.0, f64::max);
+        m.push((
+            "lateral",
+            l.force.lateral_max_n - f_t.norm(),
+            l.force.lateral_max_n - worst,
+        ));
+    }
+    let tilt = |r: &UnitQuaternion<f64>| (r * Vector3::z()).angle(&-normal);
+    m.push((
+        "tilt",
+        l.tilt_max_rad() - tilt(&rot),
+        l.tilt_max_rad() - tilt(&rot_new),
+    ));
+    let j = Matrix6::from_fn(|r, c| state.joints.jacobian[r][c]);
+    let q = Vector6::from(state.joints.positions_rad);
+    let dq = j.try_inverse().unwrap() * Vector6::from(step.to_array());
+    let joint_margin = |q: &Vector6<f64>| {
+        (0..6)
+            .map(|i| {
+                let lo = state.joints.lower_rad[i] + l.joints.margin_rad;
+                let hi = state.joints.upper_rad[i] - l.joints.margin_rad;
+                (q[i] - lo).min(hi - q[i])
+            })
+            .fold(f64::INFINITY, f64::min)
+    };
+    m.push(("joints", joint_margin(&q), joint_margin(&(q + dq))));
+    OracleMargins(m)
+}

@@ -1,0 +1,322 @@
+//! For every constraint family of the tick QP: a case where it binds and one where it does
+//! not; for every verifier limit: a hand-built unsafe command that it rejects.
+
+mod common;
+
+use common::*;
+use safety_qp::*;
+
+fn filter() -> SafetyFilter {
+    SafetyFilter::new(Limits::default(), FilterSettings::default()).unwrap()
+}
+
+fn report(decision: &Decision, kind: ConstraintKind) -> &ConstraintReport {
+    decision
+        .constraints
+        .iter()
+        .find(|c| c.kind == kind)
+        .unwrap_or_else(|| panic!("{kind:?} not reported: {:?}", decision.constraints))
+}
+
+/// Runs a nominal that should bind `kind` and one that should not, and checks both.
+fn binds_and_not(kind: ConstraintKind, state: &FilterState, binding: [f64; 6], free: [f64; 6]) {
+    let mut filter = filter();
+    let bound = filter.tick(state, &binding);
+    assert!(bound.command().is_some(), "{kind:?}: {:?}", bound.outcome);
+    assert!(
+        bound.fallback.is_none(),
+        "{kind:?} fell back: {:?}",
+        bound.fallback
+    );
+    assert!(
+        report(&bound, kind).active,
+        "{kind:?} should bind: {:?}",
+        bound.constraints
+    );
+    assert_ne!(bound.filtered.unwrap().to_array(), binding);
+
+    let free_decision = filter.tick(state, &free);
+    assert_eq!(
+        free_decision.solver.status,
+        SolverStatus::NominalFeasible,
+        "{kind:?}"
+    );
+    assert!(
+        !report(&free_decision, kind).active,
+        "{kind:?} should not bind"
+    );
+    assert_eq!(free_decision.command().unwrap().step().to_array(), free);
+}
+
+const HIGH: [f64; 3] = [0.0, 0.0, 0.45];
+
+#[test]
+fn speed_binds_for_a_fast_step_only() {
+    let mut state = probe_at(HIGH);
+    state.previous_step = Step::from_array([0.003, 0.0, 0.0, 0.0, 0.0, 0.0]);
+    binds_and_not(
+        ConstraintKind::Speed,
+        &state,
+        [0.006, 0.0, 0.0, 0.0, 0.0, 0.0],
+        [0.003, 0.0, 0.0, 0.0, 0.0, 0.0],
+    );
+}
+
+#[test]
+fn angular_speed_binds_for_a_fast_rotation_only() {
+    let mut state = probe_at(HIGH);
+    state.previous_step = Step::from_array([0.0, 0.0, 0.0, 0.0, 0.0, 0.03]);
+    binds_and_not(
+        ConstraintKind::AngularSpeed,
+        &state,
+        [0.0, 0.0, 0.0, 0.0, 0.0, 0.036],
+        [0.0, 0.0, 0.0, 0.0, 0.0, 0.03],
+    );
+}
+
+#[test]
+fn acceleration_binds_for_a_sudden_start_only() {
+    let state = probe_at(HIGH);
+    binds_and_not(
+        ConstraintKind::Acceleration,
+        &state,
+        [0.003, 0.0, 0.0, 0.0, 0.0, 0.0],
+        [0.002, 0.0, 0.0, 0.0, 0.0, 0.0],
+    );
+}
+
+#[test]
+fn angular_acceleration_binds_for_a_sudden_spin_only() {
+    let state = probe_at(HIGH);
+    binds_and_not(
+        ConstraintKind::AngularAcceleration,
+        &state,
+        [0.0, 0.0, 0.0, 0.0, 0.0, 0.02],
+        [0.0, 0.0, 0.0, 0.0, 0.0, 0.008],
+    );
+}
+
+#[test]
+fn into_tissue_binds_when_descending_fast_near_the_skin() {
+    let state = probe_at([0.0, 0.0, SKIN_Z + 0.005]);
+    binds_and_not(
+        ConstraintKind::IntoTissue,
+        &state,
+        [0.0, 0.0, -0.0008, 0.0, 0.0, 0.0],
+        [0.0, 0.0, -0.0003, 0.0, 0.0, 0.0],
+    );
+}
+
+#[test]
+fn workspace_binds_at_the_box_edge() {
+    let state = probe_at([0.8495, 0.0, 0.45]);
+    binds_and_not(
+        ConstraintKind::Workspace,
+        &state,
+        [0.001, 0.0, 0.0, 0.0, 0.0, 0.0],
+        [-0.001, 0.0, 0.0, 0.0, 0.0, 0.0],
+    );
+}
+
+#[test]
+fn surface_depth_binds_near_the_deepest_indentation() {
+    let mut state = pressed(0.0395, 7.9);
+    state.stiffness = StiffnessBounds {
+        lower_n_m: 200.0,
+        upper_n_m: 210.0,
+    };
+    binds_and_not(
+        ConstraintKind::SurfaceDepth,
+        &state,
+        [0.0, 0.0, -0.0003, 0.0, 0.0, 0.0],
+        [0.0, 0.0, -0.0001, 0.0, 0.0, 0.0],
+    );
+}
+
+#[test]
+fn contact_force_binds_near_the_hard_maximum() {
+    let state = pressed(0.0095, 19.0);
+    binds_and_not(
+        ConstraintKind::ContactForce,
+        &state,
+        [0.0, 0.0, -0.0003, 0.0, 0.0, 0.0],
+        [0.0, 0.0, -0.0002, 0.0, 0.0, 0.0],
+    );
+}
+
+#[test]
+fn scan_force_pulls_toward_the_band_while_scanning() {
+    let mut state = pressed(0.002, 3.0);
+    state.scanning = true;
+    let decision = filter().tick(&state, &[0.0; 6]);
+    assert!(report(&decision, ConstraintKind::ScanForce).active);
+    assert!(
+        decision.filtered.unwrap().dp_m[2] < -1e-5,
+        "{:?}",
+        decision.filtered
+    );
+    state.measured_wrench.force_n[2] = 7.0;
+    let relaxed = filter().tick(&state, &[0.0; 6]);
+    assert_eq!(relaxed.solver.status, SolverStatus::NominalFeasible);
+    assert!(!report(&relaxed, ConstraintKind::ScanForce).active);
+}
+
+#[test]
+fn lateral_force_binds_when_dragging_against_shear() {
+    let mut state = pressed(0.005, 10.0);
+    state.measured_wrench.force_n[0] = 9.5;
+    binds_and_not(
+        ConstraintKind::LateralForce,
+        &state,
+        [-0.0006, 0.0, 0.0, 0.0, 0.0, 0.0],
+        [0.0006, 0.0, 0.0, 0.0, 0.0, 0.0],
+    );
+}
+
+#[test]
+fn tilt_binds_at_the_cone_edge() {
+    let mut state = probe_at(HIGH);
+    // Pointing down, then tilted by 44.8 degrees about the base x axis.
+    let tilted =
+        nalgebra::UnitQuaternion::from_scaled_axis(nalgebra::Vector3::x() * 44.8f64.to_radians())
+            * nalgebra::UnitQuaternion::from_scaled_axis(
+                nalgebra::Vector3::x() * std::f64::consts::PI,
+            );
+    state.commanded_pose.rotation_vector_rad = tilted.scaled_axis().into();
+    state.measured_pose = state.commanded_pose;
+    binds_and_not(
+        ConstraintKind::Tilt,
+        &state,
+        [0.0, 0.0, 0.0, 0.008, 0.0, 0.0],
+        [0.0, 0.0, 0.0, -0.008, 0.0, 0.0],
+    );
+}
+
+#[test]
+fn joints_bind_at_the_limit_margin() {
+    let mut state = probe_at(HIGH);
+    state.joints.positions_rad[0] = 3.0 - 0.05 - 0.0005;
+    binds_and_not(
+        ConstraintKind::Joints,
+        &state,
+        [0.001, 0.0, 0.0, 0.0, 0.0, 0.0],
+        [-0.001, 0.0, 0.0, 0.0, 0.0, 0.0],
+    );
+}
+
+/// Asserts the verifier rejects `step` in `state` for `limit`.
+fn rejects(state: &FilterState, step: [f64; 6], limit: LimitKind) {
+    let verdict = check_step(state, &Limits::default(), &Step::from_array(step)).unwrap();
+    assert!(!verdict.passed, "{limit:?} passed: {verdict:?}");
+    assert!(
+        verdict.failures().contains(&limit),
+        "{limit:?} not among {:?}",
+        verdict.failures()
+    );
+}
+
+#[test]
+fn the_verifier_rejects_a_hand_built_violation_of_every_limit() {
+    let high = probe_at(HIGH);
+    assert!(
+        check_step(&high, &Limits::default(), &Step::default())
+            .unwrap()
+            .passed
+    );
+    rejects(
+        &high,
+        [f64::NAN, 0.0, 0.0, 0.0, 0.0, 0.0],
+        LimitKind::Finite,
+    );
+    let mut stale = high.clone();
+    stale.measurement_age_s = 0.05;
+    rejects(&stale, [0.0; 6], LimitKind::Freshness);
+    let mut moving = high.clone();
+    moving.previous_step = Step::from_array([0.0033, 0.0, 0.0, 0.0, 0.0, 0.033]);
+    rejects(&moving, [0.0034, 0.0, 0.0, 0.0, 0.0, 0.0], LimitKind::Speed);
+    rejects(
+        &moving,
+        [0.0033, 0.0, 0.0, 0.0, 0.0, 0.034],
+        LimitKind::AngularSpeed,
+    );
+    rejects(
+        &high,
+        [0.003, 0.0, 0.0, 0.0, 0.0, 0.0],
+        LimitKind::Acceleration,
+    );
+    rejects(
+        &high,
+        [0.0, 0.0, 0.0, 0.0, 0.0, 0.01],
+        LimitKind::AngularAcceleration,
+    );
+    rejects(
+        &probe_at([0.0, 0.0, SKIN_Z + 0.005]),
+        [0.0, 0.0, -0.0004, 0.0, 0.0, 0.0],
+        LimitKind::IntoTissue,
+    );
+    rejects(
+        &probe_at([0.8495, 0.0, 0.45]),
+        [0.001, 0.0, 0.0, 0.0, 0.0, 0.0],
+        LimitKind::Workspace,
+    );
+    let mut deep = pressed(0.0398, 7.9);
+    deep.stiffness = StiffnessBounds {
+        lower_n_m: 200.0,
+        upper_n_m: 210.0,
+    };
+    rejects(
+        &deep,
+        [0.0, 0.0, -0.0003, 0.0, 0.0, 0.0],
+        LimitKind::SurfaceDepth,
+    );
+    rejects(
+        &pressed(0.0098, 19.7),
+        [0.0, 0.0, -0.0003, 0.0, 0.0, 0.0],
+        LimitKind::ContactForce,
+    );
+    let mut sheared = pressed(0.005, 10.0);
+    sheared.measured_wrench.force_n[0] = 9.5;
+    rejects(
+        &sheared,
+        [-0.001, 0.0, 0.0, 0.0, 0.0, 0.0],
+        LimitKind::LateralForce,
+    );
+    let mut tilted = high.clone();
+    let q =
+        nalgebra::UnitQuaternion::from_scaled_axis(nalgebra::Vector3::x() * 44.9f64.to_radians())
+            * nalgebra::UnitQuaternion::from_scaled_axis(
+                nalgebra::Vector3::x() * std::f64::consts::PI,
+            );
+    tilted.commanded_pose.rotation_vector_rad = q.scaled_axis().into();
+    rejects(&tilted, [0.0, 0.0, 0.0, 0.005, 0.0, 0.0], LimitKind::Tilt);
+    let mut at_joint_limit = high.clone();
+    at_joint_limit.joints.positions_rad[2] = 2.9495;
+    rejects(
+        &at_joint_limit,
+        [0.0, 0.0, 0.001, 0.0, 0.0, 0.0],
+        LimitKind::Joints,
+    );
+}
+
+#[test]
+fn a_violated_state_accepts_only_non_worsening_commands() {
+    // The patient breathed into the probe: 23 N against a 20 N maximum.
+    let state = pressed(0.0115, 23.0);
+    rejects(
+        &state,
+        [0.0, 0.0, -0.0002, 0.0, 0.0, 0.0],
+        LimitKind::ContactForce,
+    );
+    let out = check_step(
+        &state,
+        &Limits::default(),
+        &Step::from_array([0.0, 0.0, 0.0005, 0.0, 0.0, 0.0]),
+    )
+    .unwrap();
+    assert!(out.passed, "{:?}", out.failures());
+    let decision = filter().tick(&state, &[0.0, 0.0, -0.001, 0.0, 0.0, 0.0]);
+    assert!(
+        decision.command().unwrap().step().dp_m[2] > 0.0,
+        "{decision:?}"
+    );
+}

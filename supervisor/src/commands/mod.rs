@@ -1,0 +1,4 @@
+//! One module per `usvla` subcommand.
+
+pub mod demo;
+pub mod safety;
