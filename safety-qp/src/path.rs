@@ -25,7 +25,7 @@
 
 use crate::decision::{ConstraintKind, ConstraintReport};
 use crate::limits::Limits;
-use crate::qp::{ConicProblem, INACTIVE_BOUND, Row};
+use crate::qp::{ConicProblem, Row};
 use crate::situation::Situation;
 use crate::state::FilterState;
 use nalgebra::{UnitQuaternion, Vector3};
@@ -110,6 +110,15 @@ impl Affine {
         }
         row
     }
+}
+
+/// A margin in barrier form: `h_k = h_const + c_k(x)` for k >= 1, `h_0` measured, and the
+/// most `c` can change in one step at the free-space speed cap.
+#[derive(Clone, Copy, Debug)]
+struct Margin {
+    h_const: f64,
+    h_0: f64,
+    per_step_reach: f64,
 }
 
 /// A 3-vector of affine expressions.
@@ -221,6 +230,11 @@ impl PathBuilder<'_> {
         problem
     }
 
+    /// Most a position-like expression with unit slope moves in one step: the free speed cap.
+    fn free_step_mm(&self) -> f64 {
+        self.limits.speed.free_m_s * self.situation.dt * MM
+    }
+
     fn add_step(&self, problem: &mut ConicProblem, k: usize) {
         let s = self.situation;
         let l = self.limits;
@@ -229,14 +243,12 @@ impl PathBuilder<'_> {
         let v_dt = s.speed_limit_ahead(l, k) * dt * MM;
         let w_dt = s.w_max_rad_s * dt * MM;
         let near = self.near_at(k);
-        let position = self.position(k);
 
         // Speed: (v dt, x_k - x_{k-1}) ∈ SOC, i.e. |dp_k| <= v_max dt.
         cone(
             problem,
             ConstraintKind::Speed,
             step_index,
-            true,
             v_dt - TIGHTEN,
             &self.translation_step(k),
         );
@@ -245,7 +257,6 @@ impl PathBuilder<'_> {
             problem,
             ConstraintKind::AngularSpeed,
             step_index,
-            true,
             w_dt - TIGHTEN,
             &self.rotation_step(k),
         );
@@ -256,7 +267,6 @@ impl PathBuilder<'_> {
             problem,
             ConstraintKind::Acceleration,
             step_index,
-            true,
             a_dt2 - TIGHTEN,
             &accel,
         );
@@ -267,33 +277,34 @@ impl PathBuilder<'_> {
             problem,
             ConstraintKind::AngularAcceleration,
             step_index,
-            true,
             alpha_dt2 - TIGHTEN,
             &angular_accel,
         );
 
-        // Into tissue near the skin: -n·dp_k <= v_into dt  <=>  v_into dt + n·dp_k >= 0.
-        let into = dot(&s.normal, &self.translation_step(k)).plus_constant(if near {
-            l.speed.into_tissue_m_s * dt * MM - TIGHTEN
-        } else {
-            INACTIVE_BOUND
-        });
-        problem.linear(ConstraintKind::IntoTissue, step_index, near, into.row());
-
-        self.add_workspace(problem, k, v_dt);
-        self.add_barriers(problem, k, near, v_dt);
-        self.add_contact(problem, k, &position, v_dt);
+        if near {
+            // Into tissue near the skin: -n·dp_k <= v_into dt  <=>  v_into dt + n·dp_k >= 0.
+            let into = dot(&s.normal, &self.translation_step(k))
+                .plus_constant(l.speed.into_tissue_m_s * dt * MM - TIGHTEN);
+            problem.linear(ConstraintKind::IntoTissue, step_index, true, into.row());
+        }
+        self.add_workspace(problem, k);
+        self.add_barriers(problem, k, near);
+        if self.state.scanning {
+            self.add_scan_force(problem, k);
+        }
+        if s.in_contact {
+            self.add_lateral(problem, k, v_dt);
+        }
         self.add_tilt(problem, k, w_dt);
-        self.add_joints(problem, k, v_dt, w_dt);
+        self.add_joints(problem, k, w_dt);
     }
 
     /// Workspace: `e_i·(p0 + x_k) <= max_i`, `e_i·(p0 + x_k) >= min_i`, `n̂·(p0 + x_k) <= h`,
     /// each in barrier form so that the probe can always brake before the wall.
-    fn add_workspace(&self, problem: &mut ConicProblem, k: usize, v_dt: f64) {
+    fn add_workspace(&self, problem: &mut ConicProblem, k: usize) {
         let w = &self.limits.workspace;
         let p0 = self.situation.commanded.translation.vector * MM;
         let gamma = self.gamma_translation();
-        let reach = v_dt * k as f64;
         let mut walls: Vec<(Vector3<f64>, f64)> = Vec::new();
         for axis in 0..3 {
             let mut e = Vector3::zeros();
@@ -310,8 +321,13 @@ impl PathBuilder<'_> {
         }
         for (direction, margin) in walls {
             let change = |j: usize| dot(&direction, &self.position(j));
-            let row = self.barrier(k, margin, margin, &change, reach, gamma);
-            problem.linear(ConstraintKind::Workspace, k - 1, true, row.row());
+            let margin = Margin {
+                h_const: margin,
+                h_0: margin,
+                per_step_reach: self.free_step_mm(),
+            };
+            let (row, may_bind) = self.barrier(k, margin, &change, gamma);
+            problem.linear(ConstraintKind::Workspace, k - 1, may_bind, row.row());
         }
     }
 
@@ -322,24 +338,37 @@ impl PathBuilder<'_> {
     /// - k > 1: `γ h_const + c_k(x) - (1 - γ) c_{k-1}(x) >= 0`.
     ///
     /// It lets a margin shrink by at most the fraction γ per tick, so the limit is approached
-    /// geometrically and never crossed, and the approach speed falls with the margin.
+    /// geometrically and never crossed, and the approach speed falls with the margin. Returns
+    /// the row and whether it can bind at all inside the speed cones.
     fn barrier(
         &self,
         k: usize,
-        h_const: f64,
-        h_0: f64,
+        margin: Margin,
         change: &dyn Fn(usize) -> Affine,
-        reach: f64,
         gamma: f64,
-    ) -> Affine {
-        if k == 1 {
-            Affine::constant(relax(h_const - (1.0 - gamma) * h_0, reach) - TIGHTEN)
-                .plus(&change(1), 1.0)
+    ) -> (Affine, bool) {
+        let Margin {
+            h_const,
+            h_0,
+            per_step_reach,
+        } = margin;
+        let (constant, row) = if k == 1 {
+            let constant = relax(h_const - (1.0 - gamma) * h_0, per_step_reach);
+            (
+                constant,
+                Affine::constant(constant - TIGHTEN).plus(&change(1), 1.0),
+            )
         } else {
-            Affine::constant(relax(gamma * h_const, reach) - TIGHTEN)
+            let constant = relax(gamma * h_const, per_step_reach * k as f64);
+            let row = Affine::constant(constant - TIGHTEN)
                 .plus(&change(k), 1.0)
-                .plus(&change(k - 1), -(1.0 - gamma))
-        }
+                .plus(&change(k - 1), -(1.0 - gamma));
+            (constant, row)
+        };
+        // |c_j(x)| <= j * reach inside the speed cones, so the row's value stays above
+        // constant - (k + (1 - γ)(k - 1)) reach; if that is positive the row cannot bind.
+        let worst_change = per_step_reach * (k as f64 + (1.0 - gamma) * (k as f64 - 1.0));
+        (row, constant <= worst_change + 1.0)
     }
 
     /// Barrier rate for margins moved by translation. A barrier lets the step toward the limit
@@ -358,89 +387,103 @@ impl PathBuilder<'_> {
         self.gamma_translation().min(0.9 * ratio)
     }
 
-    fn add_barriers(&self, problem: &mut ConicProblem, k: usize, near: bool, v_dt: f64) {
+    fn add_barriers(&self, problem: &mut ConicProblem, k: usize, near: bool) {
         let s = self.situation;
         let l = self.limits;
         let n = s.normal;
-        // Surface depth: margin h = (d + n·x) + D_max (mm), a = n.
-        let (applies, h) = match s.distance_m {
-            Some(d) => (true, (d + l.workspace.max_indentation_m) * MM),
-            None => (false, INACTIVE_BOUND),
-        };
         let gamma = self.gamma_translation();
         let along_normal = |scale: f64| move |j: usize| dot(&(n * scale), &self.position(j));
-        let depth = self.barrier(k, h, h, &along_normal(1.0), v_dt, gamma);
-        problem.linear(ConstraintKind::SurfaceDepth, k - 1, applies, depth.row());
+        if let Some(d) = s.distance_m {
+            // Surface depth: margin h = (d + n·x) + D_max (mm), c = n·x.
+            let h = (d + l.workspace.max_indentation_m) * MM;
+            let margin = Margin {
+                h_const: h,
+                h_0: h,
+                per_step_reach: self.free_step_mm(),
+            };
+            let (row, may_bind) = self.barrier(k, margin, &along_normal(1.0), gamma);
+            problem.linear(ConstraintKind::SurfaceDepth, k - 1, may_bind, row.row());
+        }
+        if !near {
+            return;
+        }
         // Contact force with stiffness K ∈ {k_lo, k_hi}: predicted normal force at step k is
         // F_k = F_meas + K (-n·(lag + x_k)), margin h = F_max - F_k (N), so
-        // h_const = F_max - F_meas + K n·lag, a = K n (N per mm), h_0 = F_max - F_meas.
+        // h_const = F_max - F_meas + K n·lag, c = K n·x (N per mm), h_0 = F_max - F_meas.
         let lag_along_normal = n.dot(&s.lag_m);
         for stiffness in [
             self.state.stiffness.lower_n_m,
             self.state.stiffness.upper_n_m,
         ] {
             let k_mm = stiffness / MM;
-            let h_0 = if near {
-                l.force.hard_max_n - s.normal_force_n
-            } else {
-                INACTIVE_BOUND
+            let h_0 = l.force.hard_max_n - s.normal_force_n;
+            let margin = Margin {
+                h_const: h_0 + stiffness * lag_along_normal,
+                h_0,
+                per_step_reach: k_mm * self.free_step_mm(),
             };
-            let h_const = h_0 + stiffness * lag_along_normal;
-            let row = self.barrier(k, h_const, h_0, &along_normal(k_mm), k_mm * v_dt, gamma);
-            problem.linear(ConstraintKind::ContactForce, k - 1, near, row.row());
+            let (row, may_bind) = self.barrier(k, margin, &along_normal(k_mm), gamma);
+            problem.linear(ConstraintKind::ContactForce, k - 1, may_bind, row.row());
         }
     }
 
-    /// Soft minimum force and the lateral-force cones.
-    fn add_contact(&self, problem: &mut ConicProblem, k: usize, position: &Affine3, v_dt: f64) {
+    /// Soft minimum scanning force, for both stiffness bounds: `F_k + s_k >= F_min` with
+    /// `F_k = F_meas - K n·lag - K n·x_k`, i.e. `(F_meas - K n·lag - F_min) - K n·x_k + s_k >= 0`
+    /// (soft: `s_k >= 0` is penalised in the objective).
+    fn add_scan_force(&self, problem: &mut ConicProblem, k: usize) {
         let s = self.situation;
-        let l = self.limits;
         let n = s.normal;
-        let scanning = self.state.scanning;
         let lag_along_normal = n.dot(&s.lag_m);
+        let position = self.position(k);
+        for stiffness in [
+            self.state.stiffness.lower_n_m,
+            self.state.stiffness.upper_n_m,
+        ] {
+            let constant =
+                s.normal_force_n - stiffness * lag_along_normal - self.limits.force.scan_min_n;
+            let row = Affine::constant(constant)
+                .plus(&dot(&(n * (stiffness / MM)), &position), -1.0)
+                .plus_term(col_slack(k), 1.0);
+            problem.linear(ConstraintKind::ScanForce, k - 1, true, row.row());
+        }
+        // s_k >= 0: a bound on the slack, not a limit.
+        problem.slack_bound(
+            ConstraintKind::ScanForce,
+            k - 1,
+            Affine::default().plus_term(col_slack(k), 1.0).row(),
+        );
+    }
+
+    /// Lateral force in contact, for both stiffness bounds:
+    /// `(F_lat_max, t_j·(F_t - K (lag + x_k))) ∈ SOC` for the tangent basis `t_1, t_2`.
+    fn add_lateral(&self, problem: &mut ConicProblem, k: usize, v_dt: f64) {
+        let s = self.situation;
+        let n = s.normal;
+        let position = self.position(k);
+        let lag_tangential = s.lag_m - n * n.dot(&s.lag_m);
         let (t1, t2) = s.tangent_basis();
         for stiffness in [
             self.state.stiffness.lower_n_m,
             self.state.stiffness.upper_n_m,
         ] {
             let k_mm = stiffness / MM;
-            // Scanning force: F_k + s_k >= F_min with F_k = F_meas - K n·lag - K n·x_k:
-            // (F_meas - K n·lag - F_min) - K n·x_k + s_k >= 0 (soft: s_k is penalised).
-            let constant = if scanning {
-                s.normal_force_n - stiffness * lag_along_normal - l.force.scan_min_n
-            } else {
-                INACTIVE_BOUND
-            };
-            let row = Affine::constant(constant)
-                .plus(&dot(&(n * k_mm), position), -1.0)
-                .plus_term(col_slack(k), 1.0);
-            problem.linear(ConstraintKind::ScanForce, k - 1, scanning, row.row());
-
-            // Lateral force: (F_lat_max, t_j·(F_t - K (lag + x_k))) ∈ SOC for j = 1, 2.
-            let lateral_now = s.lateral_force_n - (s.lag_m - n * lag_along_normal) * stiffness;
+            let lateral_now = s.lateral_force_n - lag_tangential * stiffness;
             let current = Vector3::new(0.0, t1.dot(&lateral_now), t2.dot(&lateral_now)).norm();
-            let radius = if s.in_contact {
-                l.force
-                    .lateral_max_n
-                    .max(current - 0.5 * k_mm * v_dt * k as f64)
-                    - TIGHTEN
-            } else {
-                INACTIVE_BOUND
-            };
-            let components = [t1, t2].map(|t| {
-                Affine::constant(t.dot(&lateral_now)).plus(&dot(&(t * k_mm), position), -1.0)
-            });
+            // Recovery: an already excessive shear must shrink by half of what one step can do.
+            let radius = self
+                .limits
+                .force
+                .lateral_max_n
+                .max(current - 0.5 * k_mm * v_dt * k as f64)
+                - TIGHTEN;
             let mut rows = vec![Row::with_bound(radius)];
-            rows.extend(components.iter().map(Affine::row));
-            problem.cone(ConstraintKind::LateralForce, k - 1, s.in_contact, rows);
+            for t in [t1, t2] {
+                let component =
+                    Affine::constant(t.dot(&lateral_now)).plus(&dot(&(t * k_mm), &position), -1.0);
+                rows.push(component.row());
+            }
+            problem.cone(ConstraintKind::LateralForce, k - 1, true, rows);
         }
-        // Slack is non-negative: s_k >= 0. A bound on the slack, not a limit: never reported.
-        problem.linear(
-            ConstraintKind::ScanForce,
-            k - 1,
-            false,
-            Affine::default().plus_term(col_slack(k), 1.0).row(),
-        );
     }
 
     /// Tilt: with `z' = z + δ × z` (z the reference pose's probe axis, δ in rad) and `e1, e2`
@@ -462,6 +505,8 @@ impl PathBuilder<'_> {
             let remaining = (1.0 - self.gamma_rotation()).powi(k as i32);
             tilt_qp - remaining * (tilt_qp - tilt_now)
         };
+        // The probe turns by at most k w dt by step k; twice that covers the first-order axis.
+        let may_bind = tilt - tilt_now <= 2.0 * k as f64 * w_dt / MM;
         let z = self.references[k - 1].rotation * Vector3::z();
         let delta = |coefs: Vector3<f64>| -> Affine {
             (0..3).fold(Affine::default(), |acc, i| {
@@ -476,14 +521,14 @@ impl PathBuilder<'_> {
         problem.cone(
             ConstraintKind::Tilt,
             k - 1,
-            true,
+            may_bind,
             vec![axial.row(), first.row(), second.row()],
         );
     }
 
     /// Joints: `q_k = q0 + J⁻¹ [x_k; φ_ref,k + δ_k]` (SI) within `[q_lo + m, q_hi - m]`, in
     /// barrier form (rate for rotation, the slower of the two).
-    fn add_joints(&self, problem: &mut ConicProblem, k: usize, v_dt: f64, w_dt: f64) {
+    fn add_joints(&self, problem: &mut ConicProblem, k: usize, w_dt: f64) {
         let s = self.situation;
         let gamma = self.gamma_rotation();
         for joint in 0..6 {
@@ -498,34 +543,34 @@ impl PathBuilder<'_> {
                         .plus_constant(inv[3 + i] * from_start[i])
                 })
             };
-            let reach = k as f64
-                * ((inv[0].powi(2) + inv[1].powi(2) + inv[2].powi(2)).sqrt() * v_dt
-                    + (inv[3].powi(2) + inv[4].powi(2) + inv[5].powi(2)).sqrt() * w_dt)
-                / MM;
+            let translation_gain = (inv[0].powi(2) + inv[1].powi(2) + inv[2].powi(2)).sqrt();
+            let rotation_gain = (inv[3].powi(2) + inv[4].powi(2) + inv[5].powi(2)).sqrt();
+            let reach = (translation_gain * self.free_step_mm() + rotation_gain * w_dt) / MM;
+            // upper margin (q_hi - m - q0) - offset, lower margin (q0 - q_lo - m) + offset
             let upper_margin = s.q_upper[joint] - s.q[joint];
             let lower_margin = s.q[joint] - s.q_lower[joint];
-            // upper margin (q_hi - m - q0) - offset, lower margin (q0 - q_lo - m) + offset
-            let up = |j: usize| Affine::default().plus(&offset(j), -1.0);
-            let upper = self.barrier(k, upper_margin, upper_margin, &up, reach, gamma);
-            problem.linear(ConstraintKind::Joints, k - 1, true, upper.row());
-            let lower = self.barrier(k, lower_margin, lower_margin, &offset, reach, gamma);
-            problem.linear(ConstraintKind::Joints, k - 1, true, lower.row());
+            let down = |j: usize| Affine::default().plus(&offset(j), -1.0);
+            for (h, change) in [
+                (upper_margin, &down as &dyn Fn(usize) -> Affine),
+                (lower_margin, &offset),
+            ] {
+                let margin = Margin {
+                    h_const: h,
+                    h_0: h,
+                    per_step_reach: reach,
+                };
+                let (row, may_bind) = self.barrier(k, margin, change, gamma);
+                problem.linear(ConstraintKind::Joints, k - 1, may_bind, row.row());
+            }
         }
     }
 }
 
-/// Adds `(radius, e) ∈ SOC`.
-fn cone(
-    problem: &mut ConicProblem,
-    kind: ConstraintKind,
-    step: usize,
-    applies: bool,
-    radius: f64,
-    e: &Affine3,
-) {
+/// Adds `(radius, e) ∈ SOC`, always solved.
+fn cone(problem: &mut ConicProblem, kind: ConstraintKind, step: usize, radius: f64, e: &Affine3) {
     let mut rows = vec![Row::with_bound(radius)];
     rows.extend(e.iter().map(Affine::row));
-    problem.cone(kind, step, applies, rows);
+    problem.cone(kind, step, true, rows);
 }
 
 /// Margins per constraint family of one path step at `x`.
@@ -538,7 +583,7 @@ pub(crate) fn step_reports(
     for block in problem
         .blocks
         .iter()
-        .filter(|b| b.step == step && b.applies)
+        .filter(|b| b.step == step && b.reported)
     {
         let margin = block.margin(x);
         match reports.iter_mut().find(|r| r.kind == block.kind) {

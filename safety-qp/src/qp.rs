@@ -5,6 +5,9 @@
 //! product of a non-negative orthant (the linear rows, `a·x <= b`) and second-order cones
 //! (`(t, v) ∈ SOC` means `t >= |v|`). `P` is diagonal here.
 //!
+//! The pattern changes only when a family starts or stops applying (contact, scanning,
+//! nearing a wall); otherwise the cached solver is updated in place.
+//!
 //! Determinism: equilibration and presolve are off, so a reused solver holds no scaling learnt
 //! from earlier data and gives the same bits as a fresh one on the same problem (tested).
 
@@ -13,10 +16,6 @@ use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
     DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SupportedConeT,
 };
-
-/// Bound given to rows that do not apply this tick: far beyond any reachable value, so the row
-/// is slack, while the sparsity pattern stays fixed.
-pub(crate) const INACTIVE_BOUND: f64 = 1.0e4;
 
 /// One constraint row `a·x <= b` (or one coordinate of a cone), stored sparsely.
 #[derive(Clone, Debug, Default)]
@@ -56,8 +55,12 @@ pub(crate) struct Block {
     pub(crate) kind: ConstraintKind,
     /// Step index within the path (0 for the tick filter).
     pub(crate) step: usize,
-    /// Whether the constraint applies this tick (inactive rows carry [`INACTIVE_BOUND`]).
-    pub(crate) applies: bool,
+    /// Whether the block goes to the solver. Blocks that provably cannot bind anywhere inside
+    /// the speed cones stay out of it (the optimum is the same without them) but are still
+    /// reported and checked.
+    pub(crate) in_solver: bool,
+    /// Whether the block is a reported constraint (bounds on slack variables are not).
+    pub(crate) reported: bool,
     rows: Vec<Row>,
     cone: bool,
 }
@@ -106,14 +109,13 @@ impl ConicProblem {
     }
 
     /// Adds the linear constraint `a·x <= b`.
-    pub(crate) fn linear(&mut self, kind: ConstraintKind, step: usize, applies: bool, row: Row) {
-        self.blocks.push(Block {
-            kind,
-            step,
-            applies,
-            rows: vec![row],
-            cone: false,
-        });
+    pub(crate) fn linear(&mut self, kind: ConstraintKind, step: usize, in_solver: bool, row: Row) {
+        self.push(kind, step, in_solver, true, vec![row], false);
+    }
+
+    /// Adds a bound on a slack variable: solved, never reported.
+    pub(crate) fn slack_bound(&mut self, kind: ConstraintKind, step: usize, row: Row) {
+        self.push(kind, step, true, false, vec![row], false);
     }
 
     /// Adds the cone `(t, v) ∈ SOC`, each coordinate given as a row's slack `b - a·x`.
@@ -121,15 +123,28 @@ impl ConicProblem {
         &mut self,
         kind: ConstraintKind,
         step: usize,
-        applies: bool,
+        in_solver: bool,
         rows: Vec<Row>,
+    ) {
+        self.push(kind, step, in_solver, true, rows, true);
+    }
+
+    fn push(
+        &mut self,
+        kind: ConstraintKind,
+        step: usize,
+        in_solver: bool,
+        reported: bool,
+        rows: Vec<Row>,
+        cone: bool,
     ) {
         self.blocks.push(Block {
             kind,
             step,
-            applies,
+            in_solver,
+            reported,
             rows,
-            cone: true,
+            cone,
         });
     }
 
@@ -138,12 +153,13 @@ impl ConicProblem {
         self.blocks.iter().all(|b| b.margin(x) >= 0.0)
     }
 
-    /// Rows in solver order: all linear rows first, then the cones in insertion order.
+    /// Solver blocks in solver order: all linear rows first, then the cones in insertion order.
     fn ordered_blocks(&self) -> impl Iterator<Item = &Block> {
-        self.blocks
-            .iter()
+        let solved = self.blocks.iter().filter(|b| b.in_solver);
+        solved
+            .clone()
             .filter(|b| !b.cone)
-            .chain(self.blocks.iter().filter(|b| b.cone))
+            .chain(solved.filter(|b| b.cone))
     }
 
     fn assemble(&self) -> Assembled {
@@ -300,6 +316,10 @@ impl CachedSolver {
             .equilibrate_enable(false)
             .presolve_enable(false)
             .input_sparse_dropzeros(false)
+            // Our problems are scaled to unit order by construction (mm, mrad, N), so the
+            // factorisation is accurate without refinement, which costs half the solve time;
+            // every answer is re-checked by the verifier anyway.
+            .iterative_refinement_enable(false)
             .build()
             .ok()
     }
