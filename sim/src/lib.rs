@@ -1,4 +1,29 @@
-//! The virtual patient (DESIGN.md section 7). Not yet implemented: issue 4 builds the phantom,
-//! breathing, contact, images, the five tasks and the expert here.
+//! The virtual patient (DESIGN.md section 7): a seeded family of subjects with an analytic,
+//! labelled anatomy, breathing and sudden motion, a nonlinear skin contact model (the UR7e twin's
+//! [`hw_ur7e::Environment`]), B-mode ultrasound and camera images rendered from the scene, the
+//! five standard-plane tasks with their success test, and a scripted expert sonographer
+//! ([`policy_api::Policy`]) that demonstrates them.
 //!
-//! This crate must never leak ground truth (the target plane error) into a policy observation.
+//! Frames: `base` (robot base, z up), `patient` (see [`anatomy`]), `tcp` (probe face centre,
+//! z along the beam, x toward the marker). Units SI.
+//!
+//! This crate must never leak ground truth (target planes, plane errors, anatomy labels) into a
+//! policy [`policy_api::Observation`]: observations carry only images, the probe state, the
+//! measured wrench and the instruction. Only the scorer and the expert (a demonstrator that is
+//! given the target at construction) see the truth.
+
+pub mod anatomy;
+pub mod geometry;
+pub mod patient;
+pub mod subject;
+pub mod ultrasound;
+
+pub use anatomy::{
+    AcousticProps, Anatomy, BreathFrame, KidneyFrame, Label, Landmarks, Tissue, Torso,
+};
+pub use geometry::{
+    pose_from_xyz_rpy, probe_rotation, rotation_angle, unwrap_angle, xyz_rpy_from_pose,
+};
+pub use patient::{ContactDetail, HeightMap, ProbeGeometry, SuddenMotion, VirtualPatient};
+pub use subject::{Breathing, HELD_OUT_BMIS, HELD_OUT_NAMES, Subject, SubjectError};
+pub use ultrasound::{UltrasoundConfig, UltrasoundRenderer};
