@@ -635,6 +635,7 @@ impl Anatomy {
 
         // Liver, gallbladder, heart, spleen, lungs (move with breathing).
         let dome_y = 0.145 + jitter(&mut r, 0.008);
+        let xiphoid_y = 0.13 + jitter(&mut r, 0.006);
         let liver_ry = 0.075;
         let z_liver = z_back + 0.5 * (z_in - z_back) - 0.005;
         let liver_rz = 0.40 * (z_in - z_back);
@@ -694,8 +695,8 @@ impl Anatomy {
         prims.push(Prim::aligned(
             Tissue::Liver,
             Motion::Organ,
-            Vector3::new(0.035, dome_y - 0.05, z_in - 0.028),
-            [0.42 * a, 0.045, 0.026],
+            Vector3::new(0.035, xiphoid_y - 0.005, z_in - 0.028),
+            [0.42 * a, 0.05, 0.03],
         ));
         prims.push(Prim::aligned(
             Tissue::Spleen,
@@ -738,7 +739,7 @@ impl Anatomy {
             aorta_cranial,
             aorta_radius_m: aorta_r,
             coeliac_origin,
-            xiphoid_y_m: 0.13 + jitter(&mut r, 0.006),
+            xiphoid_y_m: xiphoid_y,
             costal_slope: 0.45,
             liver_dome,
             left_kidney,

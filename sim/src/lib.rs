@@ -13,17 +13,30 @@
 //! given the target at construction) see the truth.
 
 pub mod anatomy;
+pub mod camera;
+pub mod closed_loop;
+pub mod expert;
+pub mod frame;
 pub mod geometry;
 pub mod patient;
 pub mod subject;
+pub mod tasks;
 pub mod ultrasound;
 
 pub use anatomy::{
     AcousticProps, Anatomy, BreathFrame, KidneyFrame, Label, Landmarks, Tissue, Torso,
 };
+pub use camera::{DepthImage, PinholeCamera, render_rgb, render_rgb_depth};
+pub use closed_loop::{
+    EpisodeResult, LoopConfig, LoopError, SpeedLimits, TickRecord, clamp_step, run_episode,
+    run_episode_recorded,
+};
+pub use expert::{EXPERT_CHUNK_LENGTH, Expert, ExpertSpeeds, TICK_S};
+pub use frame::{CAMERA_SIZE, ImageRenderer, SimImages, observation};
 pub use geometry::{
     pose_from_xyz_rpy, probe_rotation, rotation_angle, unwrap_angle, xyz_rpy_from_pose,
 };
 pub use patient::{ContactDetail, HeightMap, ProbeGeometry, SuddenMotion, VirtualPatient};
 pub use subject::{Breathing, HELD_OUT_BMIS, HELD_OUT_NAMES, Subject, SubjectError};
+pub use tasks::{PlaneError, SuccessCriteria, SuccessTracker, Task, TaskError, TaskId};
 pub use ultrasound::{UltrasoundConfig, UltrasoundRenderer};

@@ -383,6 +383,41 @@ impl VirtualPatient {
     }
 }
 
+impl VirtualPatient {
+    /// The pose `pose` moved along its own beam axis until the axial contact force is
+    /// `force_n` (static, at `time_s`); `None` if no depth within 60 mm reaches it.
+    pub fn press_to_force(
+        &self,
+        pose: &Isometry3<f64>,
+        time_s: f64,
+        force_n: f64,
+    ) -> Option<Isometry3<f64>> {
+        let axis = pose.rotation * Vector3::z();
+        let at = |d: f64| {
+            let mut p = *pose;
+            p.translation.vector += axis * d;
+            p
+        };
+        let force = |d: f64| {
+            self.contact_detail(&at(d), &Vector3::zeros(), time_s)
+                .axial_force_n
+        };
+        let (mut lo, mut hi) = (-0.06, 0.06);
+        if force(hi) < force_n || force(lo) > force_n {
+            return None;
+        }
+        for _ in 0..60 {
+            let mid = 0.5 * (lo + hi);
+            if force(mid) < force_n {
+                lo = mid
+            } else {
+                hi = mid
+            }
+        }
+        Some(at(0.5 * (lo + hi)))
+    }
+}
+
 impl Environment for VirtualPatient {
     fn contact(
         &mut self,

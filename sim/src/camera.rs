@@ -1,0 +1,432 @@
+//! Side and wrist cameras: ray casting of the analytic scene (torso with head and legs, bed,
+//! floor, probe, holder and a simplified arm), Lambert shading, and a side depth image.
+//!
+//! The side camera stands across the bed from the robot, looking at the abdomen; the wrist
+//! camera rides on the probe holder, looking along the beam past the probe. The arm is drawn as
+//! capsules from the base through an elbow found by two-link inverse kinematics (UR7e upper arm
+//! 0.425 m, forearm 0.392 m) to the flange; it is a picture, not the robot's kinematics.
+
+use crate::patient::VirtualPatient;
+use nalgebra::{Isometry3, Point3, Vector3};
+use policy_api::Image;
+
+/// A pinhole camera.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PinholeCamera {
+    /// Camera centre, base frame, m.
+    pub eye: Vector3<f64>,
+    /// Unit viewing direction.
+    pub forward: Vector3<f64>,
+    /// Unit image-right direction.
+    pub right: Vector3<f64>,
+    /// Unit image-down direction.
+    pub down: Vector3<f64>,
+    /// Horizontal field of view, rad.
+    pub fov_rad: f64,
+    /// Image width, px.
+    pub width: usize,
+    /// Image height, px.
+    pub height: usize,
+}
+
+impl PinholeCamera {
+    /// A camera at `eye` looking at `target`, with `up` roughly up in the image.
+    pub fn look_at(
+        eye: Vector3<f64>,
+        target: Vector3<f64>,
+        up: Vector3<f64>,
+        fov_rad: f64,
+        width: usize,
+        height: usize,
+    ) -> Self {
+        let forward = (target - eye).normalize();
+        let right = forward.cross(&up).normalize();
+        let down = forward.cross(&right);
+        Self {
+            eye,
+            forward,
+            right,
+            down,
+            fov_rad,
+            width,
+            height,
+        }
+    }
+
+    /// The fixed side camera (base frame), `size x size` px.
+    pub fn side(size: usize) -> Self {
+        Self::look_at(
+            Vector3::new(1.25, 0.55, 0.65),
+            Vector3::new(0.42, -0.02, 0.08),
+            Vector3::z(),
+            55f64.to_radians(),
+            size,
+            size,
+        )
+    }
+
+    /// The wrist camera for a probe at `tcp` (base frame), `size x size` px.
+    pub fn wrist(tcp: &Isometry3<f64>, size: usize) -> Self {
+        let eye = tcp * Point3::new(0.0, -0.07, -0.14);
+        let target = tcp * Point3::new(0.0, 0.0, 0.03);
+        let up = tcp.rotation * Vector3::x();
+        Self::look_at(
+            eye.coords,
+            target.coords,
+            up,
+            70f64.to_radians(),
+            size,
+            size,
+        )
+    }
+
+    fn ray(&self, col: usize, row: usize) -> Vector3<f64> {
+        let t = (0.5 * self.fov_rad).tan();
+        let u = ((col as f64 + 0.5) / self.width as f64 * 2.0 - 1.0) * t;
+        let v = ((row as f64 + 0.5) / self.height as f64 * 2.0 - 1.0) * t * self.height as f64
+            / self.width as f64;
+        (self.forward + self.right * u + self.down * v).normalize()
+    }
+}
+
+/// A depth image: distance along the optical axis per pixel, m (0 where nothing is hit).
+#[derive(Clone, Debug, PartialEq)]
+pub struct DepthImage {
+    /// Rows.
+    pub height: usize,
+    /// Columns.
+    pub width: usize,
+    /// Row-major depths, m.
+    pub depth_m: Vec<f32>,
+    /// The camera that took it (for back-projection).
+    pub camera: PinholeCamera,
+}
+
+#[derive(Clone, Copy, Debug)]
+enum Solid {
+    Capsule {
+        a: Vector3<f64>,
+        b: Vector3<f64>,
+        r: f64,
+    },
+    Sphere {
+        c: Vector3<f64>,
+        r: f64,
+    },
+    /// Box in its own frame: `frame` maps box coordinates to base.
+    Cuboid {
+        frame: Isometry3<f64>,
+        lo: Vector3<f64>,
+        hi: Vector3<f64>,
+    },
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Object {
+    solid: Solid,
+    colour: [f64; 3],
+}
+
+const SKIN: [f64; 3] = [0.86, 0.66, 0.55];
+const BED: [f64; 3] = [0.30, 0.47, 0.62];
+const FLOOR: [f64; 3] = [0.45, 0.45, 0.47];
+const WALL: [f64; 3] = [0.78, 0.78, 0.74];
+const PROBE: [f64; 3] = [0.92, 0.92, 0.94];
+const HOLDER: [f64; 3] = [0.25, 0.25, 0.28];
+const ARM: [f64; 3] = [0.62, 0.72, 0.82];
+const FLOOR_Z_M: f64 = -0.80;
+
+/// The scene at one instant.
+struct Scene<'a> {
+    patient: &'a VirtualPatient,
+    patient_pose: Isometry3<f64>,
+    breath: f64,
+    objects: Vec<Object>,
+    light: Vector3<f64>,
+}
+
+impl<'a> Scene<'a> {
+    fn new(patient: &'a VirtualPatient, tcp: &Isometry3<f64>, time_s: f64) -> Self {
+        let pp = patient.patient_pose_at(time_s);
+        let probe = patient.probe;
+        let mut objects = Vec::new();
+        let bed_frame = pp;
+        objects.push(Object {
+            solid: Solid::Cuboid {
+                frame: bed_frame,
+                lo: Vector3::new(-0.35, -1.0, -0.25),
+                hi: Vector3::new(0.35, 1.0, 0.0),
+            },
+            colour: BED,
+        });
+        let head = pp * Point3::new(0.0, 0.44, 0.11);
+        objects.push(Object {
+            solid: Solid::Sphere {
+                c: head.coords,
+                r: 0.10,
+            },
+            colour: SKIN,
+        });
+        for side in [-1.0, 1.0] {
+            let a = pp * Point3::new(side * 0.085, -0.30, 0.09);
+            let b = pp * Point3::new(side * 0.10, -0.95, 0.07);
+            objects.push(Object {
+                solid: Solid::Capsule {
+                    a: a.coords,
+                    b: b.coords,
+                    r: 0.075,
+                },
+                colour: SKIN,
+            });
+        }
+        objects.push(Object {
+            solid: Solid::Cuboid {
+                frame: *tcp,
+                lo: Vector3::new(
+                    -probe.body_half_x_m,
+                    -probe.body_half_y_m,
+                    -probe.body_length_m,
+                ),
+                hi: Vector3::new(probe.body_half_x_m, probe.body_half_y_m, -0.004),
+            },
+            colour: PROBE,
+        });
+        let holder_a = tcp * Point3::new(0.0, 0.0, -probe.body_length_m);
+        let flange = tcp * Point3::new(0.0, 0.0, -probe.body_length_m - probe.holder_length_m);
+        objects.push(Object {
+            solid: Solid::Capsule {
+                a: holder_a.coords,
+                b: flange.coords,
+                r: 0.028,
+            },
+            colour: HOLDER,
+        });
+        // Arm: base column, shoulder, elbow by two-link IK in the vertical plane, wrist, flange.
+        let shoulder = Vector3::new(0.0, 0.0, 0.163);
+        let wrist = flange.coords - Vector3::new(0.0, 0.0, -0.1);
+        let (l1, l2) = (0.425, 0.392);
+        let to_wrist = wrist - shoulder;
+        let dist = to_wrist.norm().clamp(0.05, l1 + l2 - 1e-6);
+        let dir = to_wrist / to_wrist.norm().max(1e-9);
+        let along = (l1 * l1 - l2 * l2 + dist * dist) / (2.0 * dist);
+        let up_perp = {
+            let z = Vector3::z();
+            let p = z - dir * z.dot(&dir);
+            if p.norm() > 1e-6 {
+                p.normalize()
+            } else {
+                Vector3::x()
+            }
+        };
+        let elbow = shoulder + dir * along + up_perp * (l1 * l1 - along * along).max(0.0).sqrt();
+        objects.push(Object {
+            solid: Solid::Capsule {
+                a: Vector3::new(0.0, 0.0, -0.05),
+                b: shoulder,
+                r: 0.065,
+            },
+            colour: ARM,
+        });
+        objects.push(Object {
+            solid: Solid::Capsule {
+                a: shoulder,
+                b: elbow,
+                r: 0.055,
+            },
+            colour: ARM,
+        });
+        objects.push(Object {
+            solid: Solid::Capsule {
+                a: elbow,
+                b: wrist,
+                r: 0.045,
+            },
+            colour: ARM,
+        });
+        objects.push(Object {
+            solid: Solid::Capsule {
+                a: wrist,
+                b: flange.coords,
+                r: 0.038,
+            },
+            colour: ARM,
+        });
+        Scene {
+            patient,
+            patient_pose: pp,
+            breath: patient.breathing_state(time_s),
+            objects,
+            light: Vector3::new(0.3, 0.4, 1.0).normalize(),
+        }
+    }
+
+    /// Nearest hit: distance along the ray, normal and colour.
+    fn trace(&self, o: &Vector3<f64>, d: &Vector3<f64>) -> Option<(f64, Vector3<f64>, [f64; 3])> {
+        let mut best: Option<(f64, Vector3<f64>, [f64; 3])> = None;
+        let mut take = |t: f64, n: Vector3<f64>, c: [f64; 3]| {
+            if t > 1e-6 && best.is_none_or(|(bt, _, _)| t < bt) {
+                best = Some((t, n, c));
+            }
+        };
+        let po = self
+            .patient_pose
+            .inverse_transform_point(&Point3::from(*o))
+            .coords;
+        let pd = self.patient_pose.inverse_transform_vector(d);
+        if let Some((t, n)) = self.patient.anatomy.torso.ray_hit(&po, &pd, self.breath) {
+            take(t, self.patient_pose.rotation * n, SKIN);
+        }
+        if d.z < -1e-9 {
+            take((FLOOR_Z_M - o.z) / d.z, Vector3::z(), FLOOR);
+        }
+        for obj in &self.objects {
+            if let Some((t, n)) = intersect(&obj.solid, o, d) {
+                take(t, n, obj.colour);
+            }
+        }
+        best
+    }
+
+    fn shade(&self, n: &Vector3<f64>, d: &Vector3<f64>, colour: [f64; 3]) -> [u8; 3] {
+        let n = if n.dot(d) > 0.0 { -n } else { *n };
+        let lambert = 0.35 + 0.65 * n.dot(&self.light).max(0.0);
+        colour.map(|c| (c * lambert * 255.0).clamp(0.0, 255.0) as u8)
+    }
+}
+
+fn intersect(solid: &Solid, o: &Vector3<f64>, d: &Vector3<f64>) -> Option<(f64, Vector3<f64>)> {
+    match solid {
+        Solid::Sphere { c, r } => {
+            let oc = o - c;
+            let b = oc.dot(d);
+            let h = b * b - (oc.norm_squared() - r * r);
+            if h < 0.0 {
+                return None;
+            }
+            let t = -b - h.sqrt();
+            (t > 0.0).then(|| (t, (o + d * t - c) / *r))
+        }
+        Solid::Capsule { a, b, r } => {
+            let ba = b - a;
+            let oa = o - a;
+            let baba = ba.norm_squared();
+            let bard = ba.dot(d);
+            let baoa = ba.dot(&oa);
+            let rdoa = d.dot(&oa);
+            let oaoa = oa.norm_squared();
+            let qa = baba - bard * bard;
+            let qb = baba * rdoa - baoa * bard;
+            let qc = baba * oaoa - baoa * baoa - r * r * baba;
+            let h = qb * qb - qa * qc;
+            if h < 0.0 {
+                return None;
+            }
+            let t = (-qb - h.sqrt()) / qa;
+            let y = baoa + t * bard;
+            if t > 0.0 && y > 0.0 && y < baba {
+                let p = oa + d * t;
+                return Some((t, (p - ba * (y / baba)) / *r));
+            }
+            let cap = if y <= 0.0 { *a } else { *b };
+            intersect(&Solid::Sphere { c: cap, r: *r }, o, d)
+        }
+        Solid::Cuboid { frame, lo, hi } => {
+            let lo_ = frame.inverse_transform_point(&Point3::from(*o)).coords;
+            let ld = frame.inverse_transform_vector(d);
+            let (mut t0, mut t1) = (f64::MIN, f64::MAX);
+            let mut axis = 0;
+            for i in 0..3 {
+                if ld[i].abs() < 1e-12 {
+                    if lo_[i] < lo[i] || lo_[i] > hi[i] {
+                        return None;
+                    }
+                    continue;
+                }
+                let (mut a, mut b) = ((lo[i] - lo_[i]) / ld[i], (hi[i] - lo_[i]) / ld[i]);
+                if a > b {
+                    std::mem::swap(&mut a, &mut b);
+                }
+                if a > t0 {
+                    t0 = a;
+                    axis = i;
+                }
+                t1 = t1.min(b);
+            }
+            if t0 > t1 || t0 <= 0.0 {
+                return None;
+            }
+            let mut n = Vector3::zeros();
+            n[axis] = -ld[axis].signum();
+            Some((t0, frame.rotation * n))
+        }
+    }
+}
+
+/// RGB image of `camera` (base frame) of the scene with the probe at `tcp`.
+pub fn render_rgb(
+    camera: &PinholeCamera,
+    patient: &VirtualPatient,
+    tcp: &Isometry3<f64>,
+    time_s: f64,
+) -> Image {
+    let scene = Scene::new(patient, tcp, time_s);
+    let mut data = Vec::with_capacity(camera.width * camera.height * 3);
+    for row in 0..camera.height {
+        for col in 0..camera.width {
+            let d = camera.ray(col, row);
+            let px = match scene.trace(&camera.eye, &d) {
+                Some((_, n, c)) => scene.shade(&n, &d, c),
+                None => WALL.map(|c| (c * 255.0) as u8),
+            };
+            data.extend_from_slice(&px);
+        }
+    }
+    Image {
+        height: camera.height,
+        width: camera.width,
+        channels: 3,
+        data,
+    }
+}
+
+/// RGB and depth of the same camera in one pass.
+pub fn render_rgb_depth(
+    camera: &PinholeCamera,
+    patient: &VirtualPatient,
+    tcp: &Isometry3<f64>,
+    time_s: f64,
+) -> (Image, DepthImage) {
+    let scene = Scene::new(patient, tcp, time_s);
+    let n = camera.width * camera.height;
+    let mut data = Vec::with_capacity(n * 3);
+    let mut depth_m = Vec::with_capacity(n);
+    for row in 0..camera.height {
+        for col in 0..camera.width {
+            let d = camera.ray(col, row);
+            match scene.trace(&camera.eye, &d) {
+                Some((t, nrm, c)) => {
+                    data.extend_from_slice(&scene.shade(&nrm, &d, c));
+                    depth_m.push((t * d.dot(&camera.forward)) as f32);
+                }
+                None => {
+                    data.extend_from_slice(&WALL.map(|c| (c * 255.0) as u8));
+                    depth_m.push(0.0);
+                }
+            }
+        }
+    }
+    (
+        Image {
+            height: camera.height,
+            width: camera.width,
+            channels: 3,
+            data,
+        },
+        DepthImage {
+            height: camera.height,
+            width: camera.width,
+            depth_m,
+            camera: *camera,
+        },
+    )
+}

@@ -1,0 +1,113 @@
+//! The expert on the held-out subjects, in the simple closed loop with the speed clamp.
+
+use sim::{Expert, LoopConfig, Subject, Task, TaskId, VirtualPatient, run_episode};
+
+#[test]
+fn expert_succeeds_on_held_out_subjects() {
+    let config = LoopConfig::default();
+    let trials_per_start = 2;
+    let mut table = String::from("subject        | task | success | mean ticks | max force N\n");
+    let (mut total, mut successes, mut over_limit) = (0, 0, 0usize);
+    for (si, subject) in Subject::held_out().into_iter().enumerate() {
+        let patient = VirtualPatient::new(subject);
+        for id in TaskId::ALL {
+            let task = Task::new(id, &patient);
+            let mut expert = Expert::new(
+                patient.clone(),
+                task.clone(),
+                1000 * si as u64 + id.number() as u64,
+            );
+            let (mut ok, mut n, mut ticks, mut fmax) = (0, 0, 0u64, 0f64);
+            for start in task.start_poses(&patient) {
+                for _ in 0..trials_per_start {
+                    let r = run_episode(&patient, &task, &start, &mut expert, &config)
+                        .expect("episode runs");
+                    n += 1;
+                    fmax = fmax.max(r.max_axial_force_n);
+                    if r.success {
+                        ok += 1;
+                        ticks += r.ticks;
+                    } else {
+                        eprintln!(
+                            "{} task {} failed: {:?} force {:.2}",
+                            patient.subject.name,
+                            id.number(),
+                            r.final_error,
+                            r.final_force_n
+                        );
+                    }
+                    if r.max_axial_force_n >= 20.0 {
+                        eprintln!(
+                            "{} task {}: max force {:.1} N",
+                            patient.subject.name,
+                            id.number(),
+                            r.max_axial_force_n
+                        );
+                    }
+                    over_limit += usize::from(r.max_axial_force_n >= 20.0);
+                }
+            }
+            table += &format!(
+                "{:<14} | {}    | {:>2}/{:<2}   | {:>10.0} | {:>5.1}\n",
+                patient.subject.name,
+                id.number(),
+                ok,
+                n,
+                ticks as f64 / ok.max(1) as f64,
+                fmax
+            );
+            total += n;
+            successes += ok;
+        }
+    }
+    let rate = successes as f64 / total as f64;
+    eprintln!("{table}overall {successes}/{total} = {:.1}%", 100.0 * rate);
+    assert!(rate >= 0.95, "expert success {:.1}% < 95%", 100.0 * rate);
+    assert_eq!(over_limit, 0, "the expert exceeded the 20 N hard limit");
+}
+
+#[test]
+#[ignore = "diagnostic trace: cargo test --release -p sim --test expert trace -- --ignored --nocapture"]
+fn trace() {
+    let si: usize = std::env::var("SIM_SUBJECT")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0);
+    let ti: u8 = std::env::var("SIM_TASK")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1);
+    let start_index: usize = std::env::var("SIM_START")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0);
+    let patient = VirtualPatient::new(Subject::held_out()[si].clone());
+    let task = Task::new(TaskId::from_number(ti).unwrap(), &patient);
+    let mut expert = Expert::new(patient.clone(), task.clone(), 7);
+    let mut rec = Vec::new();
+    let start = task.start_poses(&patient)[start_index];
+    let r = sim::run_episode_recorded(
+        &patient,
+        &task,
+        &start,
+        &mut expert,
+        &LoopConfig::default(),
+        Some(&mut rec),
+    )
+    .unwrap();
+    for t in rec.iter().step_by(10) {
+        let p = t.pose.translation.vector;
+        eprintln!(
+            "{:4} p=({:.3},{:.3},{:.3}) F={:6.2} off={:6.1}mm lat={:6.1}mm ang={:5.1}deg",
+            t.tick,
+            p.x,
+            p.y,
+            p.z,
+            t.axial_force_n,
+            t.error.out_of_plane_m * 1e3,
+            t.error.lateral_m * 1e3,
+            t.error.angle_rad.to_degrees()
+        );
+    }
+    eprintln!("{r:?}");
+}
