@@ -31,6 +31,8 @@ pub enum Tissue {
     KidneyCortex,
     /// Renal sinus fat at the hilum (echogenic).
     RenalSinus,
+    /// Perirenal fat around the kidney (echogenic rim).
+    PerirenalFat,
     /// Blood in vessels and heart chambers.
     Blood,
     /// Bile or other clear fluid.
@@ -60,7 +62,7 @@ pub struct AcousticProps {
 
 impl Tissue {
     /// Every tissue, in declaration order.
-    pub const ALL: [Tissue; 16] = [
+    pub const ALL: [Tissue; 17] = [
         Tissue::Air,
         Tissue::Bed,
         Tissue::Skin,
@@ -70,6 +72,7 @@ impl Tissue {
         Tissue::Spleen,
         Tissue::KidneyCortex,
         Tissue::RenalSinus,
+        Tissue::PerirenalFat,
         Tissue::Blood,
         Tissue::Fluid,
         Tissue::Bone,
@@ -89,18 +92,19 @@ impl Tissue {
     pub fn acoustic(self) -> AcousticProps {
         let (impedance_mrayl, attenuation_db_cm_mhz, backscatter) = match self {
             Tissue::Air | Tissue::Bed => (0.0004, 0.0, 0.0),
-            Tissue::Skin => (1.62, 1.2, 0.55),
-            Tissue::Fat => (1.38, 0.63, 0.18),
-            Tissue::Muscle => (1.70, 1.09, 0.30),
+            Tissue::Skin => (1.62, 1.2, 0.70),
+            Tissue::Fat => (1.38, 0.63, 0.12),
+            Tissue::Muscle => (1.70, 1.09, 0.24),
             Tissue::Liver => (1.65, 0.70, 0.50),
-            Tissue::Spleen => (1.65, 0.65, 0.45),
-            Tissue::KidneyCortex => (1.62, 0.80, 0.32),
-            Tissue::RenalSinus => (1.45, 0.70, 0.95),
-            Tissue::Blood => (1.68, 0.20, 0.015),
-            Tissue::Fluid => (1.48, 0.002, 0.005),
+            Tissue::Spleen => (1.65, 0.65, 0.46),
+            Tissue::KidneyCortex => (1.62, 0.80, 0.20),
+            Tissue::RenalSinus => (1.45, 0.70, 1.00),
+            Tissue::PerirenalFat => (1.40, 0.63, 0.75),
+            Tissue::Blood => (1.68, 0.20, 0.012),
+            Tissue::Fluid => (1.48, 0.002, 0.004),
             Tissue::Bone => (7.8, 5.0, 0.70),
-            Tissue::Cartilage => (1.70, 1.0, 0.25),
-            Tissue::Bowel => (1.60, 0.80, 0.40),
+            Tissue::Cartilage => (1.70, 1.0, 0.22),
+            Tissue::Bowel => (1.60, 0.80, 0.42),
             Tissue::Gas | Tissue::Lung => (0.0004, 12.0, 0.30),
         };
         AcousticProps {
@@ -410,7 +414,7 @@ pub struct BreathFrame {
 
 /// Layer boundaries, as offsets inward from the skin.
 const SKIN_M: f64 = 0.002;
-const RIB_DEPTH_EXTRA_M: f64 = 0.008;
+const RIB_DEPTH_EXTRA_M: f64 = 0.002;
 const RIB_PITCH_M: f64 = 0.027;
 const RIB_THICKNESS_M: f64 = 0.012;
 

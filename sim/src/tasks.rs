@@ -170,7 +170,7 @@ impl Task {
                 (entry_along(aim, beam), beam, axis, l.coeliac_origin)
             }
             TaskId::SubxiphoidTransverse => {
-                let entry = skin_above(0.0, l.xiphoid_y_m - 0.02);
+                let entry = skin_above(0.0, l.xiphoid_y_m - 0.035);
                 let beam = Vector3::new(0.0, SUBXIPHOID_TILT_RAD.sin(), -SUBXIPHOID_TILT_RAD.cos());
                 let below_wall = (an.fat_m + an.muscle_m + 0.03) / SUBXIPHOID_TILT_RAD.cos();
                 (entry, beam, Vector3::x(), entry + beam * below_wall)

@@ -52,7 +52,7 @@ impl Default for UltrasoundConfig {
             frequency_mhz: 3.5,
             dynamic_range_db: 50.0,
             gain_db: 0.0,
-            tgc_db_cm_mhz: 0.5,
+            tgc_db_cm_mhz: 0.62,
             speckle_cell_m: 0.0003,
         }
     }
@@ -79,10 +79,10 @@ pub struct UltrasoundRenderer {
     tmp: Vec<f32>,
     polar: Vec<f32>,
     /// Per tissue: amplitude factor per sample step (round trip), backscatter, impedance.
-    step_loss: [f32; 16],
-    backscatter: [f32; 16],
+    step_loss: [f32; 17],
+    backscatter: [f32; 17],
     /// Boundary table `[from][to]`: (echo amplitude, amplitude transmission).
-    boundary: [[(f32, f32); 16]; 16],
+    boundary: [[(f32, f32); 17]; 17],
     /// Millimetres per pixel of the output image.
     pixel_size_m: f64,
 }
@@ -151,9 +151,9 @@ impl UltrasoundRenderer {
             .collect();
         let norm: f32 = axial_kernel.iter().map(|w| w * w).sum::<f32>().sqrt();
         axial_kernel.iter_mut().for_each(|w| *w /= norm);
-        let mut step_loss = [0f32; 16];
-        let mut backscatter = [0f32; 16];
-        let mut boundary = [[(0f32, 1f32); 16]; 16];
+        let mut step_loss = [0f32; 17];
+        let mut backscatter = [0f32; 17];
+        let mut boundary = [[(0f32, 1f32); 17]; 17];
         for t in Tissue::ALL {
             let a = t.acoustic();
             step_loss[t.index()] = 10f64
@@ -165,8 +165,14 @@ impl UltrasoundRenderer {
                 let r = ((b.impedance_mrayl - a.impedance_mrayl)
                     / (b.impedance_mrayl + a.impedance_mrayl))
                     .powi(2);
-                // Specular echoes are a few times stronger than diffuse backscatter.
-                boundary[t.index()][u.index()] = ((6.0 * r.sqrt()) as f32, (1.0 - r) as f32);
+                // Specular echoes are a few times stronger than diffuse backscatter; organ
+                // capsules and vessel walls add a weak echo at every tissue change.
+                let echo = if t == u {
+                    0.0
+                } else {
+                    (6.0 * r.sqrt()).max(0.35)
+                };
+                boundary[t.index()][u.index()] = (echo as f32, (1.0 - r) as f32);
             }
         }
         let n = lines * samples;
@@ -275,7 +281,7 @@ impl UltrasoundRenderer {
                 }
             }
         }
-        // Point-spread function: axial Gaussian then lateral [1 2 1] / 4, on I and Q.
+        // Point-spread function: axial Gaussian then lateral binomial [1 4 6 4 1] / 16, on I and Q.
         for buf in [&mut self.i_buf, &mut self.q_buf] {
             blur_axial(buf, &mut self.tmp, samples, &self.axial_kernel);
             blur_lateral(&self.tmp, buf, lines, samples);
@@ -331,12 +337,16 @@ fn blur_axial(src: &[f32], dst: &mut [f32], samples: usize, kernel: &[f32]) {
 }
 
 fn blur_lateral(src: &[f32], dst: &mut [f32], lines: usize, samples: usize) {
+    const WEIGHTS: [f32; 5] = [1.0 / 16.0, 4.0 / 16.0, 6.0 / 16.0, 4.0 / 16.0, 1.0 / 16.0];
     for line in 0..lines {
-        let prev = line.saturating_sub(1);
-        let next = (line + 1).min(lines - 1);
-        for k in 0..samples {
-            dst[line * samples + k] = 0.5 * src[line * samples + k]
-                + 0.25 * (src[prev * samples + k] + src[next * samples + k]);
+        let out = &mut dst[line * samples..(line + 1) * samples];
+        out.fill(0.0);
+        for (j, w) in WEIGHTS.iter().enumerate() {
+            let l = (line + j).saturating_sub(2).min(lines - 1);
+            let row = &src[l * samples..(l + 1) * samples];
+            for (o, v) in out.iter_mut().zip(row) {
+                *o += w * v;
+            }
         }
     }
 }
