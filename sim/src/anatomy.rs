@@ -267,8 +267,6 @@ struct Prim {
     shape: Shape,
     tissue: Tissue,
     motion: Motion,
-    bound_centre: Vector3<f64>,
-    bound_radius: f64,
 }
 
 impl Prim {
@@ -283,13 +281,10 @@ impl Prim {
             .map(|i| (axes[i].normalize() / half[i]).transpose())
             .collect();
         let m = Matrix3::from_rows(&[rows[0], rows[1], rows[2]]);
-        let r = half.iter().cloned().fold(0.0, f64::max);
         Prim {
             shape: Shape::Ellipsoid { centre, m },
             tissue,
             motion,
-            bound_centre: centre,
-            bound_radius: r,
         }
     }
 
@@ -314,8 +309,66 @@ impl Prim {
             },
             tissue,
             motion,
-            bound_centre: (a + b) * 0.5,
-            bound_radius: ab.norm() * 0.5 + r,
+        }
+    }
+
+    /// Parameter interval `[t0, t1]` of the ray `o + t d` (|d| = 1) that can lie inside the
+    /// primitive (exact for ellipsoids, the enclosing infinite cylinder for capsules and the
+    /// vertebral column).
+    fn ray_interval(&self, o: &Vector3<f64>, d: &Vector3<f64>) -> Option<(f64, f64)> {
+        let solve = |qa: f64, qb: f64, qc: f64| {
+            if qa.abs() < 1e-14 {
+                return if qc <= 0.0 {
+                    Some((f64::MIN, f64::MAX))
+                } else {
+                    None
+                };
+            }
+            let disc = qb * qb - 4.0 * qa * qc;
+            if disc < 0.0 {
+                return None;
+            }
+            let sq = disc.sqrt();
+            Some(((-qb - sq) / (2.0 * qa), (-qb + sq) / (2.0 * qa)))
+        };
+        match &self.shape {
+            Shape::Ellipsoid { centre, m } => {
+                let lo = m * (o - centre);
+                let ld = m * d;
+                solve(
+                    ld.norm_squared(),
+                    2.0 * lo.dot(&ld),
+                    lo.norm_squared() - 1.0,
+                )
+            }
+            Shape::Capsule {
+                a,
+                ab,
+                inv_len2,
+                r2,
+            } => {
+                // Distance to the axis line: |w - ab (w.ab)/|ab|^2| with w = o + t d - a.
+                let w = o - a;
+                let (wab, dab) = (w.dot(ab), d.dot(ab));
+                let pw = w - ab * (wab * inv_len2);
+                let pd = d - ab * (dab * inv_len2);
+                solve(pd.norm_squared(), 2.0 * pw.dot(&pd), pw.norm_squared() - r2)
+            }
+            Shape::Vertebrae {
+                cx,
+                cz,
+                inv_rx,
+                inv_rz,
+                ..
+            } => {
+                let (ox, oz) = ((o.x - cx) * inv_rx, (o.z - cz) * inv_rz);
+                let (dx, dz) = (d.x * inv_rx, d.z * inv_rz);
+                solve(
+                    dx * dx + dz * dz,
+                    2.0 * (ox * dx + oz * dz),
+                    ox * ox + oz * oz - 1.0,
+                )
+            }
         }
     }
 
@@ -617,8 +670,6 @@ impl Anatomy {
             },
             tissue: Tissue::Bone,
             motion: Motion::Static,
-            bound_centre: Vector3::new(0.0, 0.0, z_sp),
-            bound_radius: 0.31,
         });
         prims.push(Prim::capsule(
             Tissue::Bone,
@@ -794,26 +845,30 @@ impl Anatomy {
         }
     }
 
-    /// Mask of the primitives the segment `p0 -> p1` (patient frame) can touch at this breath.
-    pub(crate) fn segment_mask(
+    /// For the ray `o + t d` (|d| = 1, patient frame) sampled at `t_k = (k + 0.5) dt`, the sample
+    /// ranges `[k0, k1]` in which each primitive can be hit, as `(bit, k0, k1)`, at this breath.
+    pub(crate) fn ray_spans(
         &self,
-        p0: &Vector3<f64>,
-        p1: &Vector3<f64>,
+        o: &Vector3<f64>,
+        d: &Vector3<f64>,
+        dt: f64,
+        samples: usize,
         breath: &BreathFrame,
-    ) -> u64 {
-        let mut mask = 0u64;
-        let d = p1 - p0;
-        let len2 = d.norm_squared().max(1e-12);
+        out: &mut Vec<(u64, usize, usize)>,
+    ) {
+        out.clear();
+        let last = samples as f64 - 1.0;
         for (i, prim) in self.prims.iter().enumerate() {
             let shift = self.motion_shift(prim.motion, breath);
-            let c = prim.bound_centre - Vector3::new(0.0, shift, 0.0);
-            let u = ((c - p0).dot(&d) / len2).clamp(0.0, 1.0);
-            let dist2 = (p0 + d * u - c).norm_squared();
-            if dist2 <= (prim.bound_radius + 1e-4).powi(2) {
-                mask |= 1 << i;
+            let q = Vector3::new(o.x, o.y + shift, o.z);
+            if let Some((t0, t1)) = prim.ray_interval(&q, d) {
+                let k0 = (t0 / dt - 0.5 - 1.0).floor().max(0.0);
+                let k1 = (t1 / dt - 0.5 + 1.0).ceil().min(last);
+                if k1 >= 0.0 && k0 <= last && k0 <= k1 {
+                    out.push((1u64 << i, k0 as usize, k1 as usize));
+                }
             }
         }
-        mask
     }
 
     #[inline]
@@ -830,7 +885,7 @@ impl Anatomy {
         self.label_masked(p, breath, self.all_mask())
     }
 
-    /// [`Anatomy::label`] restricted to the primitives in `mask` (see [`Anatomy::segment_mask`]).
+    /// [`Anatomy::label`] restricted to the primitives in `mask` (see `Anatomy::ray_spans`).
     #[inline]
     pub(crate) fn label_masked(&self, p: &Vector3<f64>, breath: &BreathFrame, mask: u64) -> Label {
         let t = &self.torso;
@@ -990,16 +1045,36 @@ mod tests {
     }
 
     #[test]
-    fn masks_do_not_change_labels() {
+    fn ray_spans_do_not_change_labels() {
         let an = anatomy();
-        let b = an.breath_frame(0.4);
-        let p0 = Vector3::new(0.1, 0.0, 0.2);
-        let p1 = Vector3::new(0.03, 0.01, 0.02);
-        let mask = an.segment_mask(&p0, &p1, &b);
-        assert!(mask != 0 && mask != an.all_mask());
-        for i in 0..=200 {
-            let p = p0 + (p1 - p0) * (i as f64 / 200.0);
-            assert_eq!(an.label(&p, &b), an.label_masked(&p, &b, mask));
+        let b = an.breath_frame(0.7);
+        let mut spans = Vec::new();
+        for (o, d) in [
+            (
+                Vector3::new(0.12, 0.0, 0.16),
+                Vector3::new(-0.6, 0.05, -0.8),
+            ),
+            (Vector3::new(0.0, 0.03, 0.2), Vector3::new(0.0, 0.0, -1.0)),
+            (
+                Vector3::new(-0.07, 0.07, 0.19),
+                Vector3::new(0.0, 0.57, -0.82),
+            ),
+        ] {
+            let d = d.normalize();
+            let dt = 0.16 / 400.0;
+            an.ray_spans(&o, &d, dt, 400, &b, &mut spans);
+            for k in 0..400 {
+                let p = o + d * ((k as f64 + 0.5) * dt);
+                let mask = spans
+                    .iter()
+                    .filter(|(_, k0, k1)| *k0 <= k && k <= *k1)
+                    .fold(0, |m, (bit, _, _)| m | bit);
+                assert_eq!(
+                    an.label(&p, &b),
+                    an.label_masked(&p, &b, mask),
+                    "sample {k}"
+                );
+            }
         }
     }
 

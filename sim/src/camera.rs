@@ -80,6 +80,22 @@ impl PinholeCamera {
         )
     }
 
+    /// Unit ray directions of every pixel, row-major.
+    fn rays(&self) -> Vec<Vector3<f64>> {
+        let t = (0.5 * self.fov_rad).tan();
+        let aspect = self.height as f64 / self.width as f64;
+        let mut out = Vec::with_capacity(self.width * self.height);
+        for row in 0..self.height {
+            let v = ((row as f64 + 0.5) / self.height as f64 * 2.0 - 1.0) * t * aspect;
+            for col in 0..self.width {
+                let u = ((col as f64 + 0.5) / self.width as f64 * 2.0 - 1.0) * t;
+                out.push((self.forward + self.right * u + self.down * v).normalize());
+            }
+        }
+        out
+    }
+
+    #[cfg(test)]
     fn ray(&self, col: usize, row: usize) -> Vector3<f64> {
         let t = (0.5 * self.fov_rad).tan();
         let u = ((col as f64 + 0.5) / self.width as f64 * 2.0 - 1.0) * t;
@@ -127,6 +143,29 @@ struct Object {
     colour: [f64; 3],
 }
 
+impl Object {
+    fn bounding_sphere(&self) -> (Vector3<f64>, f64) {
+        match &self.solid {
+            Solid::Capsule { a, b, r } => ((a + b) * 0.5, (b - a).norm() * 0.5 + r),
+            Solid::Sphere { c, r } => (*c, *r),
+            Solid::Cuboid { frame, lo, hi } => (
+                (frame * Point3::from((lo + hi) * 0.5)).coords,
+                (hi - lo).norm() * 0.5,
+            ),
+        }
+    }
+}
+
+/// An object prepared for rays from one eye: bounding-sphere terms precomputed.
+#[derive(Clone, Copy, Debug)]
+struct Prepared {
+    object: Object,
+    /// `eye - centre` of the bounding sphere.
+    oc: Vector3<f64>,
+    /// `|eye - centre|^2 - r^2`.
+    c: f64,
+}
+
 const SKIN: [f64; 3] = [0.86, 0.66, 0.55];
 const BED: [f64; 3] = [0.30, 0.47, 0.62];
 const FLOOR: [f64; 3] = [0.45, 0.45, 0.47];
@@ -141,7 +180,9 @@ struct Scene<'a> {
     patient: &'a VirtualPatient,
     patient_pose: Isometry3<f64>,
     breath: f64,
+    /// Bed, head and legs first (static while the patient does not move), then the rest.
     objects: Vec<Object>,
+    static_count: usize,
     light: Vector3<f64>,
 }
 
@@ -256,35 +297,62 @@ impl<'a> Scene<'a> {
             patient_pose: pp,
             breath: patient.breathing_state(time_s),
             objects,
+            static_count: 4,
             light: Vector3::new(0.3, 0.4, 1.0).normalize(),
         }
     }
 
-    /// Nearest hit: distance along the ray, normal and colour.
-    fn trace(&self, o: &Vector3<f64>, d: &Vector3<f64>) -> Option<(f64, Vector3<f64>, [f64; 3])> {
-        let mut best: Option<(f64, Vector3<f64>, [f64; 3])> = None;
-        let mut take = |t: f64, n: Vector3<f64>, c: [f64; 3]| {
-            if t > 1e-6 && best.is_none_or(|(bt, _, _)| t < bt) {
-                best = Some((t, n, c));
-            }
-        };
-        let po = self
-            .patient_pose
-            .inverse_transform_point(&Point3::from(*o))
-            .coords;
-        let pd = self.patient_pose.inverse_transform_vector(d);
-        if let Some((t, n)) = self.patient.anatomy.torso.ray_hit(&po, &pd, self.breath) {
-            take(t, self.patient_pose.rotation * n, SKIN);
-        }
+    fn prepare(&self, eye: &Vector3<f64>) -> Vec<Prepared> {
+        self.objects
+            .iter()
+            .map(|object| {
+                let (centre, r) = object.bounding_sphere();
+                let oc = eye - centre;
+                Prepared {
+                    object: *object,
+                    oc,
+                    c: oc.norm_squared() - r * r,
+                }
+            })
+            .collect()
+    }
+
+    /// Nearest hit of the static layer (floor, bed, head, legs).
+    fn trace_static(
+        &self,
+        eye: &Vector3<f64>,
+        prepared: &[Prepared],
+        d: &Vector3<f64>,
+    ) -> Option<Hit> {
+        let mut best = None;
         if d.z < -1e-9 {
-            take((FLOOR_Z_M - o.z) / d.z, Vector3::z(), FLOOR);
+            best = Some(((FLOOR_Z_M - eye.z) / d.z, Vector3::z(), FLOOR));
         }
-        for obj in &self.objects {
-            if let Some((t, n)) = intersect(&obj.solid, o, d) {
-                take(t, n, obj.colour);
+        closest(&prepared[..self.static_count], eye, d, best)
+    }
+
+    /// Nearest hit of the moving layer (torso, probe, arm), given the static hit.
+    fn trace_dynamic(
+        &self,
+        eye: &Vector3<f64>,
+        eye_patient: &Vector3<f64>,
+        prepared: &[Prepared],
+        d: &Vector3<f64>,
+        static_hit: Option<Hit>,
+    ) -> Option<Hit> {
+        let mut best = static_hit;
+        let pd = self.patient_pose.inverse_transform_vector(d);
+        if let Some((t, n)) = self
+            .patient
+            .anatomy
+            .torso
+            .ray_hit(eye_patient, &pd, self.breath)
+        {
+            if best.is_none_or(|(bt, _, _)| t < bt) {
+                best = Some((t, self.patient_pose.rotation * n, SKIN));
             }
         }
-        best
+        closest(&prepared[self.static_count..], eye, d, best)
     }
 
     fn shade(&self, n: &Vector3<f64>, d: &Vector3<f64>, colour: [f64; 3]) -> [u8; 3] {
@@ -292,6 +360,31 @@ impl<'a> Scene<'a> {
         let lambert = 0.35 + 0.65 * n.dot(&self.light).max(0.0);
         colour.map(|c| (c * lambert * 255.0).clamp(0.0, 255.0) as u8)
     }
+}
+
+/// Distance along the ray, normal, colour.
+type Hit = (f64, Vector3<f64>, [f64; 3]);
+
+fn closest(
+    prepared: &[Prepared],
+    eye: &Vector3<f64>,
+    d: &Vector3<f64>,
+    mut best: Option<Hit>,
+) -> Option<Hit> {
+    for p in prepared {
+        // Bounding-sphere rejection: missed, or entirely farther than the best hit.
+        let b = p.oc.dot(d);
+        let h = b * b - p.c;
+        if h < 0.0 || best.is_some_and(|(bt, _, _)| -b - h.sqrt() > bt) {
+            continue;
+        }
+        if let Some((t, n)) = intersect(&p.object.solid, eye, d) {
+            if t > 1e-6 && best.is_none_or(|(bt, _, _)| t < bt) {
+                best = Some((t, n, p.object.colour));
+            }
+        }
+    }
+    best
 }
 
 fn intersect(solid: &Solid, o: &Vector3<f64>, d: &Vector3<f64>) -> Option<(f64, Vector3<f64>)> {
@@ -362,6 +455,73 @@ fn intersect(solid: &Solid, o: &Vector3<f64>, d: &Vector3<f64>) -> Option<(f64, 
     }
 }
 
+/// Static-layer hits of one camera, reused while the camera and the patient pose stay put.
+#[derive(Clone, Debug, Default)]
+pub struct StaticLayerCache {
+    key: Option<(PinholeCamera, Isometry3<f64>)>,
+    hits: Vec<Option<Hit>>,
+}
+
+fn render_pass(
+    camera: &PinholeCamera,
+    patient: &VirtualPatient,
+    tcp: &Isometry3<f64>,
+    time_s: f64,
+    want_depth: bool,
+    cache: Option<&mut StaticLayerCache>,
+) -> (Image, Option<DepthImage>) {
+    let scene = Scene::new(patient, tcp, time_s);
+    let prepared = scene.prepare(&camera.eye);
+    let eye_patient = scene
+        .patient_pose
+        .inverse_transform_point(&Point3::from(camera.eye))
+        .coords;
+    let n = camera.width * camera.height;
+    let rays = camera.rays();
+    let mut local = StaticLayerCache::default();
+    let cache = cache.unwrap_or(&mut local);
+    let key = (*camera, scene.patient_pose);
+    if cache.key != Some(key) || cache.hits.len() != n {
+        cache.hits = rays
+            .iter()
+            .map(|d| scene.trace_static(&camera.eye, &prepared, d))
+            .collect();
+        cache.key = Some(key);
+    }
+    let mut data = Vec::with_capacity(n * 3);
+    let mut depth_m = Vec::with_capacity(if want_depth { n } else { 0 });
+    let wall = WALL.map(|c| (c * 255.0) as u8);
+    for (d, static_hit) in rays.iter().zip(&cache.hits) {
+        match scene.trace_dynamic(&camera.eye, &eye_patient, &prepared, d, *static_hit) {
+            Some((t, nrm, c)) => {
+                data.extend_from_slice(&scene.shade(&nrm, d, c));
+                if want_depth {
+                    depth_m.push((t * d.dot(&camera.forward)) as f32);
+                }
+            }
+            None => {
+                data.extend_from_slice(&wall);
+                if want_depth {
+                    depth_m.push(0.0);
+                }
+            }
+        }
+    }
+    let image = Image {
+        height: camera.height,
+        width: camera.width,
+        channels: 3,
+        data,
+    };
+    let depth = want_depth.then(|| DepthImage {
+        height: camera.height,
+        width: camera.width,
+        depth_m,
+        camera: *camera,
+    });
+    (image, depth)
+}
+
 /// RGB image of `camera` (base frame) of the scene with the probe at `tcp`.
 pub fn render_rgb(
     camera: &PinholeCamera,
@@ -369,24 +529,7 @@ pub fn render_rgb(
     tcp: &Isometry3<f64>,
     time_s: f64,
 ) -> Image {
-    let scene = Scene::new(patient, tcp, time_s);
-    let mut data = Vec::with_capacity(camera.width * camera.height * 3);
-    for row in 0..camera.height {
-        for col in 0..camera.width {
-            let d = camera.ray(col, row);
-            let px = match scene.trace(&camera.eye, &d) {
-                Some((_, n, c)) => scene.shade(&n, &d, c),
-                None => WALL.map(|c| (c * 255.0) as u8),
-            };
-            data.extend_from_slice(&px);
-        }
-    }
-    Image {
-        height: camera.height,
-        width: camera.width,
-        channels: 3,
-        data,
-    }
+    render_pass(camera, patient, tcp, time_s, false, None).0
 }
 
 /// RGB and depth of the same camera in one pass.
@@ -396,37 +539,45 @@ pub fn render_rgb_depth(
     tcp: &Isometry3<f64>,
     time_s: f64,
 ) -> (Image, DepthImage) {
-    let scene = Scene::new(patient, tcp, time_s);
-    let n = camera.width * camera.height;
-    let mut data = Vec::with_capacity(n * 3);
-    let mut depth_m = Vec::with_capacity(n);
-    for row in 0..camera.height {
-        for col in 0..camera.width {
-            let d = camera.ray(col, row);
-            match scene.trace(&camera.eye, &d) {
-                Some((t, nrm, c)) => {
-                    data.extend_from_slice(&scene.shade(&nrm, &d, c));
-                    depth_m.push((t * d.dot(&camera.forward)) as f32);
-                }
-                None => {
-                    data.extend_from_slice(&WALL.map(|c| (c * 255.0) as u8));
-                    depth_m.push(0.0);
-                }
-            }
-        }
-    }
-    (
-        Image {
-            height: camera.height,
-            width: camera.width,
-            channels: 3,
-            data,
-        },
-        DepthImage {
-            height: camera.height,
-            width: camera.width,
-            depth_m,
-            camera: *camera,
-        },
+    render_rgb_depth_cached(
+        camera,
+        patient,
+        tcp,
+        time_s,
+        &mut StaticLayerCache::default(),
     )
+}
+
+/// [`render_rgb_depth`] reusing the static layer (floor, bed, head, legs) between calls while
+/// the camera and the patient pose are unchanged. The output is identical to the uncached one.
+pub fn render_rgb_depth_cached(
+    camera: &PinholeCamera,
+    patient: &VirtualPatient,
+    tcp: &Isometry3<f64>,
+    time_s: f64,
+    cache: &mut StaticLayerCache,
+) -> (Image, DepthImage) {
+    let (image, depth) = render_pass(camera, patient, tcp, time_s, true, Some(cache));
+    (image, depth.expect("depth was asked for"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::subject::Subject;
+
+    #[test]
+    fn cached_static_layer_gives_the_same_image() {
+        let p = VirtualPatient::new(Subject::held_out()[0].clone());
+        let cam = PinholeCamera::side(64);
+        let tcp = Isometry3::translation(0.45, 0.0, 0.3);
+        let mut cache = StaticLayerCache::default();
+        let first = render_rgb_depth_cached(&cam, &p, &tcp, 0.0, &mut cache);
+        let moved = Isometry3::translation(0.40, 0.05, 0.28);
+        let cached = render_rgb_depth_cached(&cam, &p, &moved, 1.3, &mut cache);
+        assert_eq!(cached, render_rgb_depth(&cam, &p, &moved, 1.3));
+        assert_ne!(first.0, cached.0);
+        let rays = cam.rays();
+        assert!((rays[5 * 64 + 7] - cam.ray(7, 5)).norm() < 1e-12);
+    }
 }

@@ -1,6 +1,8 @@
 //! All images of one simulated tick, and the observation a policy is shown.
 
-use crate::camera::{DepthImage, PinholeCamera, render_rgb, render_rgb_depth};
+use crate::camera::{
+    DepthImage, PinholeCamera, StaticLayerCache, render_rgb, render_rgb_depth_cached,
+};
 use crate::geometry::xyz_rpy_from_pose;
 use crate::patient::{ContactDetail, VirtualPatient};
 use crate::ultrasound::{UltrasoundConfig, UltrasoundRenderer};
@@ -32,6 +34,7 @@ pub struct ImageRenderer {
     pub side_camera: PinholeCamera,
     /// Wrist camera size, px.
     pub wrist_size: usize,
+    side_cache: StaticLayerCache,
 }
 
 impl ImageRenderer {
@@ -50,6 +53,7 @@ impl ImageRenderer {
             ultrasound: UltrasoundRenderer::new(config, patient),
             side_camera: PinholeCamera::side(camera_size),
             wrist_size: camera_size,
+            side_cache: StaticLayerCache::default(),
         }
     }
 
@@ -61,7 +65,13 @@ impl ImageRenderer {
         time_s: f64,
     ) -> SimImages {
         let ultrasound = self.ultrasound.render(patient, tcp, time_s);
-        let (side, side_depth) = render_rgb_depth(&self.side_camera, patient, tcp, time_s);
+        let (side, side_depth) = render_rgb_depth_cached(
+            &self.side_camera,
+            patient,
+            tcp,
+            time_s,
+            &mut self.side_cache,
+        );
         let wrist = render_rgb(
             &PinholeCamera::wrist(tcp, self.wrist_size),
             patient,

@@ -26,7 +26,10 @@ pub mod ultrasound;
 pub use anatomy::{
     AcousticProps, Anatomy, BreathFrame, KidneyFrame, Label, Landmarks, Tissue, Torso,
 };
-pub use camera::{DepthImage, PinholeCamera, render_rgb, render_rgb_depth};
+pub use camera::{
+    DepthImage, PinholeCamera, StaticLayerCache, render_rgb, render_rgb_depth,
+    render_rgb_depth_cached,
+};
 pub use closed_loop::{
     EpisodeResult, LoopConfig, LoopError, SpeedLimits, TickRecord, clamp_step, run_episode,
     run_episode_recorded,

@@ -78,6 +78,7 @@ pub struct UltrasoundRenderer {
     q_buf: Vec<f32>,
     tmp: Vec<f32>,
     polar: Vec<f32>,
+    spans: Vec<(u64, usize, usize)>,
     /// Per tissue: amplitude factor per sample step (round trip), backscatter, impedance.
     step_loss: [f32; 17],
     backscatter: [f32; 17],
@@ -190,6 +191,7 @@ impl UltrasoundRenderer {
             q_buf: vec![0.0; n],
             tmp: vec![0.0; n],
             polar: vec![0.0; n],
+            spans: Vec::with_capacity(64),
             step_loss,
             backscatter,
             boundary,
@@ -245,12 +247,17 @@ impl UltrasoundRenderer {
             }
             let origin = to_patient * Point3::from(patient.probe.face_point(theta));
             let dir = to_patient.rotation * patient.probe.beam_dir(theta);
-            let end = origin + dir * cfg.depth_m;
-            let mask = an.segment_mask(&origin.coords, &end.coords, &breath);
+            an.ray_spans(&origin.coords, &dir, dr, samples, &breath, &mut self.spans);
             let mut amplitude = 1.0f32;
             let mut prev = Tissue::Skin;
             for k in 0..samples {
                 let p = origin.coords + dir * ((k as f64 + 0.5) * dr);
+                let mut mask = 0u64;
+                for (bit, k0, k1) in &self.spans {
+                    if *k0 <= k && k <= *k1 {
+                        mask |= bit;
+                    }
+                }
                 let label = an.label_masked(&p, &breath, mask);
                 let t = label.tissue;
                 let mut echo = 0.0f32;
