@@ -62,16 +62,15 @@ fn cpu_time(c: &mut Criterion) {
     let wrist = PinholeCamera::wrist(&pose, 224);
     let n = 100;
     let measure = |name: &str, f: &mut dyn FnMut()| {
-        if let (Some(t0), ()) = (thread_cpu_s(), (0..n).for_each(|_| f())) {
-            if let Some(t1) = thread_cpu_s() {
-                let ms = (t1 - t0) * 1000.0 / n as f64;
-                println!(
-                    "cpu-time {name}: {ms:.2} ms per call ({:.2} x the 66.7 ms tick, {:.2} x the 20 ms target)",
-                    ms / 66.7,
-                    ms / 20.0
-                );
-            }
-        }
+        let Some(t0) = thread_cpu_s() else { return };
+        (0..n).for_each(|_| f());
+        let Some(t1) = thread_cpu_s() else { return };
+        let ms = (t1 - t0) * 1000.0 / n as f64;
+        println!(
+            "cpu-time {name}: {ms:.2} ms per call ({:.2} x the 66.7 ms tick, {:.2} x the 20 ms target)",
+            ms / 66.7,
+            ms / 20.0
+        );
     };
     measure("ultrasound_480x640", &mut || {
         drop(black_box(renderer.ultrasound.render(&patient, &pose, 0.3)))

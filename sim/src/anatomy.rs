@@ -173,15 +173,13 @@ impl Torso {
     ) -> Option<(f64, Vector3<f64>)> {
         let a = self.half_width_m;
         let zc = self.centre_z_m;
-        let mut best: Option<(f64, Vector3<f64>)> = None;
-        let mut consider = |t: f64, n: Vector3<f64>| {
-            if t > 1e-9 && best.is_none_or(|(bt, _)| t < bt) {
-                best = Some((t, n));
-            }
-        };
-        for (b, upper) in [(self.top_at(s), true), (self.bottom_half_depth_m, false)] {
-            let (ia, ib) = (1.0 / (a * a), 1.0 / (b * b));
-            let oz = o.z - zc;
+        let ia = 1.0 / (a * a);
+        let oz = o.z - zc;
+        let top = self.top_at(s);
+        // (t, surface: 0 upper half, 1 lower half, 2 cap at -L, 3 cap at +L, 4 none)
+        let mut best = (f64::MAX, 4u8);
+        for (half, b) in [(0u8, top), (1u8, self.bottom_half_depth_m)] {
+            let ib = 1.0 / (b * b);
             let qa = d.x * d.x * ia + d.z * d.z * ib;
             let qb = 2.0 * (o.x * d.x * ia + oz * d.z * ib);
             let qc = o.x * o.x * ia + oz * oz * ib - 1.0;
@@ -191,36 +189,49 @@ impl Torso {
             }
             let sq = disc.sqrt();
             for t in [(-qb - sq) / (2.0 * qa), (-qb + sq) / (2.0 * qa)] {
-                let h = o + d * t;
-                let ok_half = if upper {
-                    h.z >= zc
+                if t <= 1e-9 || t >= best.0 {
+                    continue;
+                }
+                let (hy, hz) = (o.y + d.y * t, o.z + d.z * t);
+                let ok_half = if half == 0 {
+                    hz >= zc
                 } else {
-                    h.z < zc && h.z >= 0.0
+                    hz < zc && hz >= 0.0
                 };
-                if ok_half && h.y.abs() <= self.half_length_m {
-                    let n = Vector3::new(h.x * ia, 0.0, (h.z - zc) * ib).normalize();
-                    consider(t, n);
+                if ok_half && hy.abs() <= self.half_length_m {
+                    best = (t, half);
                 }
             }
         }
-        // End caps.
-        for sign in [-1.0, 1.0] {
-            if d.y.abs() < 1e-12 {
-                continue;
-            }
-            let t = (sign * self.half_length_m - o.y) / d.y;
-            let h = o + d * t;
-            let dz = h.z - zc;
-            let b = if dz >= 0.0 {
-                self.top_at(s)
-            } else {
-                self.bottom_half_depth_m
-            };
-            if h.z >= 0.0 && (h.x / a).powi(2) + (dz / b).powi(2) <= 1.0 {
-                consider(t, Vector3::new(0.0, sign, 0.0));
+        if d.y.abs() > 1e-12 {
+            for (cap, sign) in [(2u8, -1.0), (3u8, 1.0)] {
+                let t = (sign * self.half_length_m - o.y) / d.y;
+                if t <= 1e-9 || t >= best.0 {
+                    continue;
+                }
+                let (hx, hz) = (o.x + d.x * t, o.z + d.z * t);
+                let dz = hz - zc;
+                let b = if dz >= 0.0 {
+                    top
+                } else {
+                    self.bottom_half_depth_m
+                };
+                if hz >= 0.0 && (hx / a).powi(2) + (dz / b).powi(2) <= 1.0 {
+                    best = (t, cap);
+                }
             }
         }
-        best
+        let (t, surface) = best;
+        let h = o + d * t;
+        let normal = match surface {
+            0 => Vector3::new(h.x * ia, 0.0, (h.z - zc) / (top * top)).normalize(),
+            1 => Vector3::new(h.x * ia, 0.0, (h.z - zc) / self.bottom_half_depth_m.powi(2))
+                .normalize(),
+            2 => -Vector3::y(),
+            3 => Vector3::y(),
+            _ => return None,
+        };
+        Some((t, normal))
     }
 }
 

@@ -347,10 +347,9 @@ impl<'a> Scene<'a> {
             .anatomy
             .torso
             .ray_hit(eye_patient, &pd, self.breath)
+            && best.is_none_or(|(bt, _, _)| t < bt)
         {
-            if best.is_none_or(|(bt, _, _)| t < bt) {
-                best = Some((t, self.patient_pose.rotation * n, SKIN));
-            }
+            best = Some((t, self.patient_pose.rotation * n, SKIN));
         }
         closest(&prepared[self.static_count..], eye, d, best)
     }
@@ -378,10 +377,11 @@ fn closest(
         if h < 0.0 || best.is_some_and(|(bt, _, _)| -b - h.sqrt() > bt) {
             continue;
         }
-        if let Some((t, n)) = intersect(&p.object.solid, eye, d) {
-            if t > 1e-6 && best.is_none_or(|(bt, _, _)| t < bt) {
-                best = Some((t, n, p.object.colour));
-            }
+        if let Some((t, n)) = intersect(&p.object.solid, eye, d)
+            && t > 1e-6
+            && best.is_none_or(|(bt, _, _)| t < bt)
+        {
+            best = Some((t, n, p.object.colour));
         }
     }
     best
@@ -513,7 +513,7 @@ fn render_pass(
         channels: 3,
         data,
     };
-    let depth = want_depth.then(|| DepthImage {
+    let depth = want_depth.then_some(DepthImage {
         height: camera.height,
         width: camera.width,
         depth_m,
