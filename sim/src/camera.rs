@@ -7,7 +7,7 @@
 //! 0.425 m, forearm 0.392 m) to the flange; it is a picture, not the robot's kinematics.
 
 use crate::patient::VirtualPatient;
-use nalgebra::{Isometry3, Point3, Vector3};
+use nalgebra::{Isometry3, Matrix3, Point3, Vector3};
 use policy_api::Image;
 
 /// A pinhole camera.
@@ -129,9 +129,12 @@ enum Solid {
         c: Vector3<f64>,
         r: f64,
     },
-    /// Box in its own frame: `frame` maps box coordinates to base.
+    /// Box in its own frame: `frame` maps box coordinates to base (`inv` is its inverse
+    /// rotation as a matrix, `rot` the rotation).
     Cuboid {
         frame: Isometry3<f64>,
+        inv: Matrix3<f64>,
+        rot: Matrix3<f64>,
         lo: Vector3<f64>,
         hi: Vector3<f64>,
     },
@@ -148,7 +151,7 @@ impl Object {
         match &self.solid {
             Solid::Capsule { a, b, r } => ((a + b) * 0.5, (b - a).norm() * 0.5 + r),
             Solid::Sphere { c, r } => (*c, *r),
-            Solid::Cuboid { frame, lo, hi } => (
+            Solid::Cuboid { frame, lo, hi, .. } => (
                 (frame * Point3::from((lo + hi) * 0.5)).coords,
                 (hi - lo).norm() * 0.5,
             ),
@@ -195,6 +198,12 @@ impl<'a> Scene<'a> {
         objects.push(Object {
             solid: Solid::Cuboid {
                 frame: bed_frame,
+                inv: bed_frame
+                    .rotation
+                    .inverse()
+                    .to_rotation_matrix()
+                    .into_inner(),
+                rot: bed_frame.rotation.to_rotation_matrix().into_inner(),
                 lo: Vector3::new(-0.35, -1.0, -0.25),
                 hi: Vector3::new(0.35, 1.0, 0.0),
             },
@@ -223,6 +232,8 @@ impl<'a> Scene<'a> {
         objects.push(Object {
             solid: Solid::Cuboid {
                 frame: *tcp,
+                inv: tcp.rotation.inverse().to_rotation_matrix().into_inner(),
+                rot: tcp.rotation.to_rotation_matrix().into_inner(),
                 lo: Vector3::new(
                     -probe.body_half_x_m,
                     -probe.body_half_y_m,
@@ -423,9 +434,15 @@ fn intersect(solid: &Solid, o: &Vector3<f64>, d: &Vector3<f64>) -> Option<(f64, 
             let cap = if y <= 0.0 { *a } else { *b };
             intersect(&Solid::Sphere { c: cap, r: *r }, o, d)
         }
-        Solid::Cuboid { frame, lo, hi } => {
-            let lo_ = frame.inverse_transform_point(&Point3::from(*o)).coords;
-            let ld = frame.inverse_transform_vector(d);
+        Solid::Cuboid {
+            frame,
+            inv,
+            rot,
+            lo,
+            hi,
+        } => {
+            let lo_ = inv * (o - frame.translation.vector);
+            let ld = inv * d;
             let (mut t0, mut t1) = (f64::MIN, f64::MAX);
             let mut axis = 0;
             for i in 0..3 {
@@ -450,7 +467,7 @@ fn intersect(solid: &Solid, o: &Vector3<f64>, d: &Vector3<f64>) -> Option<(f64, 
             }
             let mut n = Vector3::zeros();
             n[axis] = -ld[axis].signum();
-            Some((t0, frame.rotation * n))
+            Some((t0, rot * n))
         }
     }
 }

@@ -269,9 +269,9 @@ impl UltrasoundRenderer {
                 }
                 let q = label.tissue_point * inv_cell;
                 let h = hash_cell(
-                    q.x.floor() as i64,
-                    q.y.floor() as i64,
-                    q.z.floor() as i64,
+                    fast_floor(q.x),
+                    fast_floor(q.y),
+                    fast_floor(q.z),
                     t.index() as u64,
                 );
                 let u = |shift: u32| ((h >> shift) & 0xFFFF) as f32 * (1.0 / 65536.0);
@@ -301,7 +301,7 @@ impl UltrasoundRenderer {
                 let idx = line * samples + k;
                 let (i, q) = (self.i_buf[idx], self.q_buf[idx]);
                 let env = (i * i + q * q).sqrt() * self.tgc[k];
-                let db = 20.0 * (env + 1e-9).log10();
+                let db = DB_PER_NEPER * (env + 1e-9).ln();
                 self.polar[idx] = ((db - floor_db as f32) * scale).clamp(0.0, 255.0);
             }
         }
@@ -325,6 +325,16 @@ impl UltrasoundRenderer {
             data,
         }
     }
+}
+
+/// `20 log10(x) = (20 / ln 10) ln(x)`.
+const DB_PER_NEPER: f32 = 8.685_889;
+
+/// `floor` without a libm call (the baseline x86-64 target has no rounding instruction).
+#[inline]
+fn fast_floor(x: f64) -> i64 {
+    let i = x as i64;
+    if (i as f64) > x { i - 1 } else { i }
 }
 
 fn blur_axial(src: &[f32], dst: &mut [f32], samples: usize, kernel: &[f32]) {
@@ -354,6 +364,29 @@ fn blur_lateral(src: &[f32], dst: &mut [f32], lines: usize, samples: usize) {
             for (o, v) in out.iter_mut().zip(row) {
                 *o += w * v;
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::fast_floor;
+
+    #[test]
+    fn fast_floor_matches_floor() {
+        for x in [
+            -2.5,
+            -2.0,
+            -1e-9,
+            0.0,
+            1e-9,
+            0.999,
+            1.0,
+            7.3,
+            -7.3,
+            1e6 + 0.5,
+        ] {
+            assert_eq!(fast_floor(x), x.floor() as i64, "{x}");
         }
     }
 }
