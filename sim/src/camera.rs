@@ -493,37 +493,103 @@ fn render_pass(
         .patient_pose
         .inverse_transform_point(&Point3::from(camera.eye))
         .coords;
-    let n = camera.width * camera.height;
+    let (w, h) = (camera.width, camera.height);
+    let n = w * h;
     let rays = camera.rays();
-    let mut local = StaticLayerCache::default();
-    let cache = cache.unwrap_or(&mut local);
-    let key = (*camera, scene.patient_pose);
-    if cache.key != Some(key) || cache.hits.len() != n {
-        cache.hits = rays
-            .iter()
-            .map(|d| scene.trace_static(&camera.eye, &prepared, d))
-            .collect();
-        cache.key = Some(key);
-    }
-    let mut data = Vec::with_capacity(n * 3);
-    let mut depth_m = Vec::with_capacity(if want_depth { n } else { 0 });
-    let wall = WALL.map(|c| (c * 255.0) as u8);
-    for (d, static_hit) in rays.iter().zip(&cache.hits) {
-        match scene.trace_dynamic(&camera.eye, &eye_patient, &prepared, d, *static_hit) {
-            Some((t, nrm, c)) => {
-                data.extend_from_slice(&scene.shade(&nrm, d, c));
-                if want_depth {
-                    depth_m.push((t * d.dot(&camera.forward)) as f32);
-                }
+    let cached: Option<&[Option<Hit>]> = match cache {
+        Some(cache) => {
+            let key = (*camera, scene.patient_pose);
+            if cache.key != Some(key) || cache.hits.len() != n {
+                cache.hits = rays
+                    .iter()
+                    .map(|d| scene.trace_static(&camera.eye, &prepared, d))
+                    .collect();
+                cache.key = Some(key);
             }
-            None => {
-                data.extend_from_slice(&wall);
-                if want_depth {
-                    depth_m.push(0.0);
+            Some(&cache.hits)
+        }
+        None => None,
+    };
+    let trace = |idx: usize| {
+        let d = &rays[idx];
+        let static_hit = match cached {
+            Some(hits) => hits[idx],
+            None => scene.trace_static(&camera.eye, &prepared, d),
+        };
+        scene.trace_dynamic(&camera.eye, &eye_patient, &prepared, d, static_hit)
+    };
+    let wall = WALL.map(|c| (c * 255.0) as u8);
+    let finish = |idx: usize, hit: &Option<Hit>| match hit {
+        Some((t, nrm, c)) => (
+            scene.shade(nrm, &rays[idx], *c),
+            (t * rays[idx].dot(&camera.forward)) as f32,
+        ),
+        None => (wall, 0.0),
+    };
+    // Adaptive sampling: trace every other pixel (and the last row and column), then fill each
+    // remaining pixel by interpolation where its traced neighbours see the same smooth surface
+    // (same material, depth within 3 %, normals within about 14 degrees), else trace it.
+    let mut hits: Vec<Option<Hit>> = vec![None; n];
+    let mut rgb = vec![[0u8; 3]; n];
+    let mut depth = vec![0f32; n];
+    let coarse = |i: usize, len: usize| i.is_multiple_of(2) || i == len - 1;
+    for r in (0..h).filter(|&r| coarse(r, h)) {
+        for c in (0..w).filter(|&c| coarse(c, w)) {
+            let idx = r * w + c;
+            hits[idx] = trace(idx);
+            (rgb[idx], depth[idx]) = finish(idx, &hits[idx]);
+        }
+    }
+    for r in 0..h {
+        for c in 0..w {
+            if coarse(r, h) && coarse(c, w) {
+                continue;
+            }
+            let idx = r * w + c;
+            let (r0, c0) = (r & !1, c & !1);
+            let (r1, c1) = ((r0 + 2).min(h - 1), (c0 + 2).min(w - 1));
+            let corners = [r0 * w + c0, r0 * w + c1, r1 * w + c0, r1 * w + c1];
+            let first = hits[corners[0]];
+            let smooth = corners.iter().all(|&k| match (&hits[k], &first) {
+                (None, None) => true,
+                (Some((t, nk, ck)), Some((t0, n0, c0))) => {
+                    ck == c0 && (t - t0).abs() < 0.03 * t0 && nk.dot(n0) > 0.97
                 }
+                _ => false,
+            });
+            if smooth {
+                let fr = if r1 > r0 {
+                    (r - r0) as f32 / (r1 - r0) as f32
+                } else {
+                    0.0
+                };
+                let fc = if c1 > c0 {
+                    (c - c0) as f32 / (c1 - c0) as f32
+                } else {
+                    0.0
+                };
+                let wts = [
+                    (1.0 - fr) * (1.0 - fc),
+                    (1.0 - fr) * fc,
+                    fr * (1.0 - fc),
+                    fr * fc,
+                ];
+                let mut acc = [0f32; 4];
+                for (&k, wt) in corners.iter().zip(wts) {
+                    for ch in 0..3 {
+                        acc[ch] += wt * rgb[k][ch] as f32;
+                    }
+                    acc[3] += wt * depth[k];
+                }
+                rgb[idx] = [acc[0], acc[1], acc[2]].map(|v| (v + 0.5) as u8);
+                depth[idx] = acc[3];
+            } else {
+                (rgb[idx], depth[idx]) = finish(idx, &trace(idx));
             }
         }
     }
+    let data: Vec<u8> = rgb.into_iter().flatten().collect();
+    let depth_m = if want_depth { depth } else { Vec::new() };
     let image = Image {
         height: camera.height,
         width: camera.width,
