@@ -522,5 +522,15 @@ mod tests {
         let moved =
             p.patient_pose_at(2.0).translation.vector - p.patient_in_base.translation.vector;
         assert!((moved - Vector3::new(0.0, 0.02, 0.01)).norm() < 1e-12);
+        // The patient rising 10 mm into a pressed probe raises the force.
+        p.breathing_enabled = false;
+        let pose = pressed(&p, 0.004, 0.0);
+        let before = p
+            .contact_detail(&pose, &Vector3::zeros(), 0.5)
+            .axial_force_n;
+        let after = p
+            .contact_detail(&pose, &Vector3::zeros(), 2.0)
+            .axial_force_n;
+        assert!(after > before + 5.0, "{before} N -> {after} N");
     }
 }

@@ -111,3 +111,46 @@ fn trace() {
     }
     eprintln!("{r:?}");
 }
+
+#[test]
+fn expert_demonstrates_on_training_subjects() {
+    // Training subjects span BMI 17-33 and the full stiffness range (down to 0.2 N/mm).
+    let config = LoopConfig::default();
+    let (mut ok, mut n) = (0, 0);
+    for seed in 0..8u64 {
+        let patient = VirtualPatient::new(Subject::training(seed));
+        for id in TaskId::ALL {
+            let task = Task::new(id, &patient);
+            let mut expert = Expert::new(patient.clone(), task.clone(), seed);
+            for start in task.start_poses(&patient).iter().step_by(3) {
+                let r = run_episode(&patient, &task, start, &mut expert, &config)
+                    .expect("episode runs");
+                n += 1;
+                ok += usize::from(r.success);
+                assert!(
+                    r.max_axial_force_n < 20.0,
+                    "{} task {}: {:.1} N",
+                    patient.subject.name,
+                    id.number(),
+                    r.max_axial_force_n
+                );
+                if !r.success {
+                    eprintln!(
+                        "{} (BMI {:.1}, k {:.2} N/mm) task {} failed: {:?} force {:.2}",
+                        patient.subject.name,
+                        patient.subject.bmi,
+                        patient.subject.stiffness_n_per_mm,
+                        id.number(),
+                        r.final_error,
+                        r.final_force_n
+                    );
+                }
+            }
+        }
+    }
+    eprintln!("training subjects: {ok}/{n}");
+    assert!(
+        ok as f64 >= 0.9 * n as f64,
+        "expert success on training subjects {ok}/{n}"
+    );
+}
