@@ -67,8 +67,8 @@ impl PinholeCamera {
 
     /// The wrist camera for a probe at `tcp` (base frame), `size x size` px.
     pub fn wrist(tcp: &Isometry3<f64>, size: usize) -> Self {
-        let eye = tcp * Point3::new(0.0, -0.07, -0.14);
-        let target = tcp * Point3::new(0.0, 0.0, 0.03);
+        let eye = tcp * Point3::new(0.0, -0.09, -0.11);
+        let target = tcp * Point3::new(0.0, 0.01, 0.025);
         let up = tcp.rotation * Vector3::x();
         Self::look_at(
             eye.coords,
