@@ -154,3 +154,64 @@ fn expert_demonstrates_on_training_subjects() {
         "expert success on training subjects {ok}/{n}"
     );
 }
+
+/// Wraps the expert and checks what a policy is shown.
+struct Inspecting {
+    inner: Expert,
+    seen: usize,
+}
+
+impl policy_api::Policy for Inspecting {
+    fn info(&self) -> policy_api::PolicyInfo {
+        self.inner.info()
+    }
+    fn reset(&mut self) -> Result<(), policy_api::PolicyError> {
+        self.inner.reset()
+    }
+    fn infer(
+        &mut self,
+        obs: &policy_api::Observation,
+    ) -> Result<policy_api::ActionChunk, policy_api::PolicyError> {
+        let us = obs
+            .ultrasound
+            .as_ref()
+            .expect("ultrasound in the observation");
+        assert_eq!((us.height, us.width, us.channels), (480, 640, 1));
+        for cam in [&obs.side_camera, &obs.wrist_camera] {
+            let cam = cam.as_ref().expect("camera in the observation");
+            assert_eq!((cam.height, cam.width, cam.channels), (224, 224, 3));
+        }
+        assert_eq!(obs.prompt, "Acquire the left kidney long-axis view");
+        assert_eq!(obs.state.len(), 6);
+        self.seen += 1;
+        let chunk = self.inner.infer(obs)?;
+        assert_eq!(chunk.actions.len(), 50);
+        Ok(chunk)
+    }
+}
+
+#[test]
+fn closed_loop_with_images() {
+    use policy_api::Policy;
+    let patient = VirtualPatient::new(Subject::held_out()[0].clone());
+    let task = Task::new(TaskId::LeftKidneyLongAxis, &patient);
+    let mut policy = Inspecting {
+        inner: Expert::new(patient.clone(), task.clone(), 3),
+        seen: 0,
+    };
+    assert_eq!(policy.info().chunk_length, 50);
+    let config = LoopConfig {
+        render_images: true,
+        ..LoopConfig::default()
+    };
+    let r = run_episode(
+        &patient,
+        &task,
+        &task.start_poses(&patient)[5],
+        &mut policy,
+        &config,
+    )
+    .unwrap();
+    assert!(r.success, "{r:?}");
+    assert!(policy.seen > 10);
+}
