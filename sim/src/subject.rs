@@ -67,7 +67,9 @@ pub struct Subject {
 #[derive(Debug, Error, PartialEq)]
 pub enum SubjectError {
     /// The name is neither `heldout-<bmi>` with a known BMI nor `train-<seed>`.
-    #[error("unknown subject '{0}': use heldout-18.1, heldout-22.9, heldout-26.0 or train-<seed>")]
+    #[error(
+        "unknown subject '{0}': use heldout-18.1, heldout-22.9, heldout-26.0, train-<seed> or train-<seed>-bmi<bmi>"
+    )]
     Unknown(String),
 }
 
@@ -94,27 +96,34 @@ impl Subject {
         Self::generate(format!("train-{seed}"), internal, bmi)
     }
 
-    /// A training subject from `seed` with a chosen BMI (clamped to 15-40).
+    /// A training subject from `seed` with a chosen BMI (clamped to 15-40, rounded to 0.1);
+    /// named `train-<seed>-bmi<bmi>`.
     pub fn training_with_bmi(seed: u64, bmi: f64) -> Subject {
         let internal = crate::geometry::mix64(seed ^ 0x7A11_5EED) & !HELD_OUT_BIT;
         let bmi = if bmi.is_finite() {
-            bmi.clamp(15.0, 40.0)
+            (bmi.clamp(15.0, 40.0) * 10.0).round() / 10.0
         } else {
             22.0
         };
         Self::generate(format!("train-{seed}-bmi{bmi:.1}"), internal, bmi)
     }
 
-    /// Parses `heldout-18.1`, `heldout-22.9`, `heldout-26.0` or `train-<seed>`.
+    /// Parses `heldout-18.1`, `heldout-22.9`, `heldout-26.0`, `train-<seed>` or
+    /// `train-<seed>-bmi<bmi>` (BMI 15-40).
     pub fn from_name(name: &str) -> Result<Subject, SubjectError> {
         if let Some(index) = HELD_OUT_NAMES.iter().position(|n| *n == name) {
             return Self::held_out_index(index).ok_or_else(|| SubjectError::Unknown(name.into()));
         }
-        if let Some(seed) = name
-            .strip_prefix("train-")
-            .and_then(|s| s.parse::<u64>().ok())
-        {
-            return Ok(Self::training(seed));
+        if let Some(rest) = name.strip_prefix("train-") {
+            if let Ok(seed) = rest.parse::<u64>() {
+                return Ok(Self::training(seed));
+            }
+            if let Some((seed, bmi)) = rest.split_once("-bmi")
+                && let (Ok(seed), Ok(bmi)) = (seed.parse::<u64>(), bmi.parse::<f64>())
+                && (15.0..=40.0).contains(&bmi)
+            {
+                return Ok(Self::training_with_bmi(seed, bmi));
+            }
         }
         Err(SubjectError::Unknown(name.chars().take(64).collect()))
     }
@@ -186,6 +195,10 @@ mod tests {
         }
         assert_ne!(Subject::training(1), Subject::training(2));
         assert_eq!(Subject::training(7), Subject::training(7));
+        let chosen = Subject::training_with_bmi(7, 31.04);
+        assert_eq!(chosen.bmi, 31.0);
+        assert_eq!(Subject::from_name(&chosen.name), Ok(chosen.clone()));
+        assert!(Subject::from_name("train-7-bmi99").is_err());
     }
 
     proptest! {

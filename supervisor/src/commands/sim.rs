@@ -13,7 +13,7 @@ pub enum SimCommand {
     /// Write PNGs of the ultrasound, side, side-depth and wrist images at the task's target pose
     /// (pressed to 7.5 N) and at its first start pose.
     Render {
-        /// Subject: heldout-18.1, heldout-22.9, heldout-26.0 or train-<seed>.
+        /// Subject: heldout-18.1, heldout-22.9, heldout-26.0, train-<seed> or train-<seed>-bmi<bmi>.
         #[arg(long)]
         subject: String,
         /// Task number 1-5.
