@@ -23,6 +23,9 @@ enum Command {
     /// The safety filter as a command-line tool.
     #[command(subcommand)]
     Safety(commands::safety::SafetyCommand),
+    /// The virtual patient: render its images.
+    #[command(subcommand)]
+    Sim(commands::sim::SimCommand),
 }
 
 fn main() -> ExitCode {
@@ -34,6 +37,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Demo(args) => commands::demo::run(&args),
         Command::Safety(command) => commands::safety::run(command),
+        Command::Sim(command) => commands::sim::run(command).map(|()| ExitCode::SUCCESS),
     };
     match result {
         Ok(code) => code,
