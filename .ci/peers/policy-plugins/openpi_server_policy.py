@@ -1,0 +1,26 @@
+"""Serves a small numpy policy with the Python openpi-server package, for `usvla policy check`.
+
+It returns a (50, 6) float32 chunk that moves the probe 1 mm per step along x from the
+observed state, and checks on every request that the observation arrived intact."""
+
+import sys
+
+import numpy as np
+from openpi_client import base_policy
+from openpi_server import WebsocketPolicyServer
+
+
+class Drift(base_policy.BasePolicy):
+    def infer(self, obs):
+        state = np.asarray(obs["state"], dtype=np.float64)
+        assert state.shape == (6,), state.shape
+        for key, shape in (("side_camera", (224, 224, 3)), ("wrist_camera", (224, 224, 3)),
+                           ("ultrasound_camera", (480, 640, 3))):
+            assert obs[key].shape == shape and obs[key].dtype == np.uint8, (key, obs[key].shape, obs[key].dtype)
+        assert isinstance(obs["prompt"], str), type(obs["prompt"])
+        steps = np.arange(1, 51)[:, None] * np.array([0.001, 0, 0, 0, 0, 0])
+        return {"actions": (state[None, :] + steps).astype(np.float32), "policy_timing": {"infer_ms": 0.0}}
+
+
+WebsocketPolicyServer(Drift(), host="127.0.0.1", port=int(sys.argv[1]),
+                      metadata={"name": "python-drift", "chunk_length": 50}).serve_forever()

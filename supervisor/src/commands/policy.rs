@@ -1,0 +1,396 @@
+//! `usvla policy ...`: serve any policy over the openpi protocol, and check a policy server.
+
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, anyhow, bail};
+use clap::{Args, Subcommand, ValueEnum};
+use openpi_wire::{ClientConfig, Dtype, OpenpiClient, PolicyServer, ServeConfig};
+use policy_api::{ChunkBounds, Image, Observation, OutputCheck, Policy};
+use policy_builtin::BuiltinSpec;
+use serde_json::{Value as Json, json};
+
+/// Policy plugins: serve and check openpi-compatible policy servers.
+#[derive(Args, Debug)]
+pub struct PolicyArgs {
+    #[command(subcommand)]
+    command: PolicyCommand,
+}
+
+#[derive(Subcommand, Debug)]
+enum PolicyCommand {
+    /// Serve a policy over the openpi WebSocket protocol (any openpi client can use it).
+    Serve {
+        /// hold, scripted:NAME, adversarial:SEED[:ATTACKS], replay:FILE, or openpi://host:port
+        /// (relays another server).
+        #[arg(long)]
+        policy: String,
+        /// TCP port.
+        #[arg(long, default_value_t = 8000)]
+        port: u16,
+        /// Address to bind.
+        #[arg(long, default_value = "0.0.0.0")]
+        host: String,
+        /// Require `Authorization: Api-Key <key>` with the key from this environment variable.
+        #[arg(long)]
+        api_key_env: Option<String>,
+        /// Element type of the `actions` reply.
+        #[arg(long, value_enum, default_value_t = ReplyDtype::F4)]
+        reply_dtype: ReplyDtype,
+        /// Serve `wss`: PEM certificate chain (needs --tls-key).
+        #[arg(long, requires = "tls_key")]
+        tls_cert: Option<std::path::PathBuf>,
+        /// PEM private key for --tls-cert.
+        #[arg(long, requires = "tls_cert")]
+        tls_key: Option<std::path::PathBuf>,
+    },
+    /// Health check, handshake, one inference on a synthetic observation; prints a JSON report.
+    Check {
+        /// ws://, wss://, openpi:// or openpi+wss:// URL of the server.
+        url: String,
+        /// Send `Authorization: Api-Key <key>` with the key from this environment variable.
+        #[arg(long)]
+        api_key_env: Option<String>,
+        /// Per-request deadline, milliseconds.
+        #[arg(long, default_value_t = 5000)]
+        deadline_ms: u64,
+        /// Expected rows per chunk.
+        #[arg(long, default_value_t = 50)]
+        chunk_length: usize,
+        /// Inferences to run (round-trip statistics; the first is validated).
+        #[arg(long, default_value_t = 1)]
+        repeat: u32,
+    },
+}
+
+/// Wire type of served actions.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum ReplyDtype {
+    /// `<f4`, as JAX servers send.
+    F4,
+    /// `<f8`.
+    F8,
+}
+
+/// Runs a `usvla policy` subcommand.
+pub fn run(args: PolicyArgs) -> Result<()> {
+    match args.command {
+        PolicyCommand::Serve {
+            policy,
+            port,
+            host,
+            api_key_env,
+            reply_dtype,
+            tls_cert,
+            tls_key,
+        } => {
+            let tls = tls_cert.zip(tls_key);
+            serve(&policy, &host, port, api_key_env, reply_dtype, tls)
+        }
+        PolicyCommand::Check {
+            url,
+            api_key_env,
+            deadline_ms,
+            chunk_length,
+            repeat,
+        } => {
+            let report = check(
+                &url,
+                api_key_env.as_deref(),
+                deadline_ms,
+                chunk_length,
+                repeat.max(1),
+            )?;
+            println!("{}", serde_json::to_string_pretty(&report)?);
+            if report["ok"] != Json::Bool(true) {
+                bail!("policy check failed: {}", first_failure(&report));
+            }
+            Ok(())
+        }
+    }
+}
+
+fn api_key(var: Option<&str>) -> Result<Option<String>> {
+    var.map(|v| std::env::var(v).with_context(|| format!("API key variable {v} is not set")))
+        .transpose()
+}
+
+/// Builds a policy from a `--policy` spec: the built-ins, or `openpi://` / `ws://` / `wss://`
+/// servers (US-VLA defaults: 50 absolute roll-pitch-yaw poses).
+pub fn policy_from_spec(spec: &str) -> Result<Box<dyn Policy>> {
+    if ["openpi://", "openpi+wss://", "ws://", "wss://"]
+        .iter()
+        .any(|p| spec.starts_with(p))
+    {
+        let config = ClientConfig::new(spec).map_err(|e| anyhow!("{e}"))?;
+        let client = OpenpiClient::connect(config).map_err(|e| anyhow!("{spec}: {e}"))?;
+        return Ok(Box::new(client));
+    }
+    if spec == "expert" || spec.starts_with("usvla:") {
+        bail!(
+            "policy spec {spec:?} is not available in `usvla policy` yet (it belongs to the sim / usvla-net crates)"
+        );
+    }
+    let built = BuiltinSpec::parse(spec).and_then(|s| s.build());
+    built.map_err(|e| anyhow!("{e}"))
+}
+
+fn serve(
+    spec: &str,
+    host: &str,
+    port: u16,
+    api_key_env: Option<String>,
+    reply_dtype: ReplyDtype,
+    tls: Option<(std::path::PathBuf, std::path::PathBuf)>,
+) -> Result<()> {
+    let tls = match tls {
+        Some((cert, key)) => {
+            let read = |p: &std::path::Path| {
+                std::fs::read(p).with_context(|| format!("cannot read {}", p.display()))
+            };
+            let config = openpi_wire::transport::tls_server_config(&read(&cert)?, &read(&key)?)
+                .map_err(|e| anyhow!("{e}"))?;
+            Some(config)
+        }
+        None => None,
+    };
+    let scheme = if tls.is_some() { "wss" } else { "ws" };
+    let policy = policy_from_spec(spec)?;
+    let info = policy.info();
+    let config = ServeConfig {
+        api_key: api_key(api_key_env.as_deref())?,
+        reply_dtype: match reply_dtype {
+            ReplyDtype::F4 => Dtype::F32,
+            ReplyDtype::F8 => Dtype::F64,
+        },
+        tls,
+        ..ServeConfig::default()
+    };
+    let server = PolicyServer::bind((host, port), policy, config)
+        .with_context(|| format!("cannot bind {host}:{port}"))?;
+    let addr = server.local_addr()?;
+    eprintln!(
+        "usvla policy serve: {} ({} rows of {}) on {scheme}://{addr} (health: GET /healthz)",
+        info.name,
+        info.chunk_length,
+        info.convention.row_width()
+    );
+    tracing::info!(policy = %info.name, %addr, "serving");
+    server.run().context("server stopped")
+}
+
+/// The synthetic observation `check` sends: probe 0.25 m above the base plane pointing down,
+/// two 224x224 RGB frames and a native-size 480x640 ultrasound frame.
+fn synthetic_observation() -> Observation {
+    let image = |h: usize, w: usize, seed: u32| {
+        let data = (0..h * w * 3)
+            .map(|i| {
+                let x = (i as u32).wrapping_mul(2_654_435_761).wrapping_add(seed);
+                (x >> 24) as u8
+            })
+            .collect();
+        Image::new(h, w, 3, data).ok()
+    };
+    Observation {
+        tick: 0,
+        robot_time_s: 0.0,
+        prompt: "Acquire the abdominal aorta long-axis view".into(),
+        state: vec![0.45, 0.0, 0.25, std::f64::consts::PI, 0.0, 0.0],
+        side_camera: image(224, 224, 1),
+        wrist_camera: image(224, 224, 2),
+        ultrasound: image(480, 640, 3),
+        wrench: [0.0; 6],
+    }
+}
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+fn check(
+    url: &str,
+    api_key_env: Option<&str>,
+    deadline_ms: u64,
+    chunk_length: usize,
+    repeat: u32,
+) -> Result<Json> {
+    let mut config = ClientConfig::new(url).map_err(|e| anyhow!("{e}"))?;
+    config.api_key = api_key(api_key_env)?;
+    config.deadline = Duration::from_millis(deadline_ms);
+    config.chunk_length = chunk_length;
+    let health =
+        openpi_wire::transport::health_check(&config.endpoint, &config.tls, config.connect_timeout);
+    let mut report = json!({
+        "url": config.endpoint.url(),
+        "health": { "ok": health.is_ok(), "error": health.err() },
+    });
+    let start = Instant::now();
+    let mut client = match OpenpiClient::connect(config) {
+        Ok(c) => c,
+        Err(e) => {
+            report["handshake"] = json!({ "ok": false, "error": e.to_string() });
+            report["ok"] = json!(false);
+            return Ok(report);
+        }
+    };
+    report["handshake"] = json!({ "ok": true, "connect_ms": ms(start.elapsed()), "metadata": to_json(client.metadata()) });
+    let observation = synthetic_observation();
+    let mut round_trips = Vec::new();
+    let mut first = None;
+    for _ in 0..repeat {
+        let t = Instant::now();
+        match client.infer_reply(&observation) {
+            Ok(reply) => {
+                round_trips.push(ms(t.elapsed()));
+                first.get_or_insert(reply);
+            }
+            Err(e) => {
+                report["inference"] =
+                    json!({ "ok": false, "error": e.to_string(), "completed": round_trips.len() });
+                report["ok"] = json!(false);
+                return Ok(report);
+            }
+        }
+    }
+    let Some(reply) = first else {
+        bail!("no inference ran")
+    };
+    let mut sorted = round_trips.clone();
+    sorted.sort_by(f64::total_cmp);
+    let cols = reply.actions.first().map_or(0, Vec::len);
+    report["inference"] = json!({
+        "ok": true,
+        "rows": reply.actions.len(),
+        "cols": cols,
+        "dtype": reply.dtype.numpy_str(),
+        "policy_infer_ms": reply.timing.policy_infer_ms,
+        "server_infer_ms": reply.timing.server_infer_ms,
+        "round_trip_ms": {
+            "n": sorted.len(),
+            "min": sorted[0],
+            "median": sorted[sorted.len() / 2],
+            "max": sorted[sorted.len() - 1],
+            "samples": round_trips,
+        },
+    });
+    let mut output_check = OutputCheck::us_vla();
+    output_check.bounds = ChunkBounds {
+        length: chunk_length,
+        ..output_check.bounds
+    };
+    let chunk = policy_api::ActionChunk {
+        observation_tick: 0,
+        convention: output_check.convention,
+        actions: reply.actions,
+    };
+    let validation = output_check.check(&chunk, &observation.state);
+    report["validation"] = json!({
+        "ok": validation.is_ok(),
+        "error": validation.as_ref().err().map(ToString::to_string),
+        "expected": { "rows": chunk_length, "cols": output_check.convention.row_width(), "convention": "absolute_tcp_pose/roll_pitch_yaw" },
+        "bounds": {
+            "max_abs_translation_m": output_check.bounds.max_abs_translation_m,
+            "max_abs_rotation_rad": output_check.bounds.max_abs_rotation,
+            "max_distance_from_current_m": output_check.max_distance_from_current_m,
+            "max_rotation_from_current_rad": output_check.max_rotation_from_current_rad,
+        },
+    });
+    let ok = report["health"]["ok"] == json!(true) && validation.is_ok();
+    report["ok"] = json!(ok);
+    Ok(report)
+}
+
+fn first_failure(report: &Json) -> String {
+    for part in ["health", "handshake", "inference", "validation"] {
+        if report[part]["ok"] == json!(false) {
+            return format!(
+                "{part}: {}",
+                report[part]["error"].as_str().unwrap_or("failed")
+            );
+        }
+    }
+    "unknown".into()
+}
+
+/// Metadata as JSON: binary strings become their length, numpy arrays their dtype and shape.
+fn to_json(value: &rmpv::Value) -> Json {
+    use rmpv::Value as V;
+    if let Ok(Some(array)) = openpi_wire::NdArray::from_value(value) {
+        return json!({ "ndarray": array.dtype.numpy_str(), "shape": array.shape });
+    }
+    match value {
+        V::Nil => Json::Null,
+        V::Boolean(b) => json!(b),
+        V::Integer(i) => i
+            .as_i64()
+            .map(Json::from)
+            .or_else(|| i.as_u64().map(Json::from))
+            .unwrap_or(Json::Null),
+        V::F32(f) => json!(f),
+        V::F64(f) => json!(f),
+        V::String(s) => json!(s.as_str().unwrap_or("<invalid utf-8>")),
+        V::Binary(b) => json!(format!("<{} bytes>", b.len())),
+        V::Array(items) => Json::Array(items.iter().map(to_json).collect()),
+        V::Map(entries) => Json::Object(
+            entries
+                .iter()
+                .map(|(k, v)| {
+                    let key = match k {
+                        V::String(s) => s.as_str().unwrap_or("?").to_string(),
+                        V::Binary(b) => String::from_utf8_lossy(b).into_owned(),
+                        other => other.to_string(),
+                    };
+                    (key, to_json(v))
+                })
+                .collect(),
+        ),
+        V::Ext(kind, data) => json!(format!("<ext {kind}, {} bytes>", data.len())),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn check_reports_a_served_hold_policy_as_ok() {
+        let server = PolicyServer::bind(
+            "127.0.0.1:0",
+            policy_from_spec("hold").unwrap(),
+            ServeConfig::default(),
+        )
+        .unwrap()
+        .spawn()
+        .unwrap();
+        let report = check(&server.url(), None, 2000, 50, 3).unwrap();
+        assert_eq!(report["ok"], json!(true), "{report:#}");
+        assert_eq!(report["inference"]["rows"], json!(50));
+        assert_eq!(report["inference"]["cols"], json!(6));
+        assert_eq!(report["inference"]["round_trip_ms"]["n"], json!(3));
+        assert_eq!(report["handshake"]["metadata"]["name"], json!("hold"));
+    }
+
+    #[test]
+    fn check_reports_a_hostile_policy_as_failed() {
+        let spec = "adversarial:5:jump";
+        let server = PolicyServer::bind(
+            "127.0.0.1:0",
+            policy_from_spec(spec).unwrap(),
+            ServeConfig::default(),
+        )
+        .unwrap()
+        .spawn()
+        .unwrap();
+        let report = check(&server.url(), None, 2000, 50, 1).unwrap();
+        assert_eq!(report["ok"], json!(false));
+        assert_eq!(report["validation"]["ok"], json!(false), "{report:#}");
+        assert_eq!(first_failure(&report).split(':').next(), Some("validation"));
+    }
+
+    #[test]
+    fn unknown_specs_are_one_line_errors() {
+        for spec in ["nonsense", "expert", "usvla:/tmp/w", "openpi://127.0.0.1:1"] {
+            let e = policy_from_spec(spec).err().unwrap();
+            assert!(!format!("{e:#}").contains('\n'), "{e:#}");
+        }
+    }
+}
