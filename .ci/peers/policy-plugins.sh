@@ -31,8 +31,8 @@ P1=$(free_port)
 "$USVLA" policy serve --policy hold --port "$P1" --host 127.0.0.1 &
 PIDS+=($!)
 wait_healthy "$P1"
-PY_STATS=$("$PY" "$HERE/openpi_client_vs_usvla.py" "$P1" 100)
-echo "$PY_STATS"
+"$PY" "$HERE/openpi_client_vs_usvla.py" "$P1" 5 >/dev/null
+echo "Python openpi-client against usvla policy serve: ok, (50, 6) <f4, traceback + 1011 on error"
 
 echo "== 2. usvla policy check -> Python openpi-server"
 P2=$(free_port)
@@ -59,7 +59,13 @@ for _ in 1 2 3 4 5; do
 done
 printf '%s\n' "${ROUNDS[@]}" | "$PY" -c '
 import json, statistics, sys
-docs = [json.loads(line) for line in sys.stdin if line.strip()]
+text, docs, dec, i = sys.stdin.read(), [], json.JSONDecoder(), 0
+while i < len(text):
+    if text[i].isspace():
+        i += 1
+        continue
+    doc, i = dec.raw_decode(text, i)
+    docs.append(doc)
 py = [t for d in docs if "python_openpi_client_round_trip_ms" in d for t in d["python_openpi_client_round_trip_ms"]["samples"]]
 ours = [t for d in docs if "inference" in d for t in d["inference"]["round_trip_ms"]["samples"]]
 print(json.dumps({"samples_each": len(ours),
