@@ -458,9 +458,103 @@ pub fn pack(value: &Value) -> Vec<u8> {
 /// Decodes one msgpack value after checking it against `limits` ([`scan`]).
 pub fn unpack(bytes: &[u8], limits: &Limits) -> Result<Value, CodecError> {
     scan(bytes, limits)?;
-    let mut reader = bytes;
-    rmpv::decode::read_value_with_max_depth(&mut reader, limits.max_depth + 8)
-        .map_err(|e| CodecError::Msgpack(e.to_string().replace('\n', " ")))
+    let mut pos = 0;
+    let value = parse(bytes, &mut pos)?;
+    Ok(value)
+}
+
+/// Builds the value at `pos` from input that [`scan`] accepted (bounds are still checked, so
+/// a bug here is an error, never a panic). Binary and text payloads are copied once.
+fn parse(bytes: &[u8], pos: &mut usize) -> Result<Value, CodecError> {
+    let start = *pos;
+    let short = || CodecError::Truncated {
+        offset: start,
+        needed: 1,
+    };
+    let mut take = |n: usize| -> Result<&[u8], CodecError> {
+        let end = pos
+            .checked_add(n)
+            .filter(|&e| e <= bytes.len())
+            .ok_or_else(short)?;
+        let slice = &bytes[*pos..end];
+        *pos = end;
+        Ok(slice)
+    };
+    let be = |b: &[u8]| b.iter().fold(0u64, |acc, x| (acc << 8) | u64::from(*x));
+    let marker = take(1)?[0];
+    let sized = |n: u64| usize::try_from(n).map_err(|_| short());
+    Ok(match marker {
+        0x00..=0x7f => Value::from(u64::from(marker)),
+        0xe0..=0xff => Value::from(i64::from(marker as i8)),
+        0xc0 => Value::Nil,
+        0xc2 => Value::Boolean(false),
+        0xc3 => Value::Boolean(true),
+        0x80..=0x8f | 0xde | 0xdf => {
+            let len = match marker {
+                0xde => be(take(2)?),
+                0xdf => be(take(4)?),
+                _ => u64::from(marker & 0x0f),
+            };
+            let mut entries = Vec::with_capacity(sized(len)?.min(bytes.len()));
+            for _ in 0..len {
+                let k = parse(bytes, pos)?;
+                let v = parse(bytes, pos)?;
+                entries.push((k, v));
+            }
+            Value::Map(entries)
+        }
+        0x90..=0x9f | 0xdc | 0xdd => {
+            let len = match marker {
+                0xdc => be(take(2)?),
+                0xdd => be(take(4)?),
+                _ => u64::from(marker & 0x0f),
+            };
+            let mut items = Vec::with_capacity(sized(len)?.min(bytes.len()));
+            for _ in 0..len {
+                items.push(parse(bytes, pos)?);
+            }
+            Value::Array(items)
+        }
+        0xa0..=0xbf | 0xd9..=0xdb => {
+            let len = match marker {
+                0xd9 => be(take(1)?),
+                0xda => be(take(2)?),
+                0xdb => be(take(4)?),
+                _ => u64::from(marker & 0x1f),
+            };
+            let data = take(sized(len)?)?;
+            let text = std::str::from_utf8(data).map_err(|_| {
+                CodecError::Msgpack(format!("text string at byte {start} is not valid UTF-8"))
+            })?;
+            Value::from(text)
+        }
+        0xc4..=0xc6 => {
+            let len = be(take(1 << (marker - 0xc4))?);
+            Value::Binary(take(sized(len)?)?.to_vec())
+        }
+        0xc7..=0xc9 => {
+            let len = be(take(1 << (marker - 0xc7))?);
+            let kind = take(1)?[0] as i8;
+            Value::Ext(kind, take(sized(len)?)?.to_vec())
+        }
+        0xd4..=0xd8 => {
+            let kind = take(1)?[0] as i8;
+            Value::Ext(kind, take(1 << (marker - 0xd4))?.to_vec())
+        }
+        0xca => Value::F32(f32::from_bits(be(take(4)?) as u32)),
+        0xcb => Value::F64(f64::from_bits(be(take(8)?))),
+        0xcc..=0xcf => Value::from(be(take(1 << (marker - 0xcc))?)),
+        0xd0 => Value::from(i64::from(take(1)?[0] as i8)),
+        0xd1 => Value::from(i64::from(be(take(2)?) as u16 as i16)),
+        0xd2 => Value::from(i64::from(be(take(4)?) as u32 as i32)),
+        0xd3 => Value::from(be(take(8)?) as i64),
+        0xc1 => {
+            return Err(CodecError::InvalidMarker {
+                marker,
+                offset: start,
+            });
+        }
+    })
 }
 
 /// Walks the msgpack structure without building it: exactly one complete value, within the
@@ -801,6 +895,17 @@ mod tests {
             prop_assert_eq!(unpack(&bytes, &limits()), Ok(value));
             for cut in 0..bytes.len() {
                 prop_assert!(unpack(&bytes[..cut], &limits()).is_err());
+            }
+        }
+
+        #[test]
+        fn the_parser_agrees_with_rmpv(value in arb_value(), junk in proptest::collection::vec(any::<u8>(), 0..64)) {
+            let bytes = pack(&value);
+            let mut reader = &bytes[..];
+            prop_assert_eq!(unpack(&bytes, &limits()), Ok(rmpv::decode::read_value(&mut reader).unwrap()));
+            if let Ok(ours) = unpack(&junk, &limits()) {
+                let mut reader = &junk[..];
+                prop_assert_eq!(Some(ours), rmpv::decode::read_value(&mut reader).ok());
             }
         }
 

@@ -20,8 +20,8 @@ pub struct PolicyArgs {
 enum PolicyCommand {
     /// Serve a policy over the openpi WebSocket protocol (any openpi client can use it).
     Serve {
-        /// hold, scripted:NAME, adversarial:SEED[:ATTACKS], replay:FILE, or openpi://host:port
-        /// (relays another server).
+        /// hold, scripted:NAME, adversarial:SEED[:ATTACKS], replay:FILE, manifest:FILE, or
+        /// openpi://host:port (relays another server).
         #[arg(long)]
         policy: String,
         /// TCP port.
@@ -125,6 +125,9 @@ pub fn policy_from_spec(spec: &str) -> Result<Box<dyn Policy>> {
         let client = OpenpiClient::connect(config).map_err(|e| anyhow!("{spec}: {e}"))?;
         return Ok(Box::new(client));
     }
+    if let Some(path) = spec.strip_prefix("manifest:") {
+        return policy_from_manifest(std::path::Path::new(path));
+    }
     if spec == "expert" || spec.starts_with("usvla:") {
         bail!(
             "policy spec {spec:?} is not available in `usvla policy` yet (it belongs to the sim / usvla-net crates)"
@@ -132,6 +135,30 @@ pub fn policy_from_spec(spec: &str) -> Result<Box<dyn Policy>> {
     }
     let built = BuiltinSpec::parse(spec).and_then(|s| s.build());
     built.map_err(|e| anyhow!("{e}"))
+}
+
+/// Builds the policy a plugin manifest describes: a built-in, a running openpi server, or a
+/// process plugin that is spawned, health-checked and connected (and stopped when dropped).
+pub fn policy_from_manifest(path: &std::path::Path) -> Result<Box<dyn Policy>> {
+    use policy_api::{PluginKind, PluginManifest};
+    let manifest =
+        PluginManifest::from_file(path).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+    Ok(match manifest.kind {
+        PluginKind::Builtin => {
+            let spec = manifest.builtin.as_deref().unwrap_or_default();
+            BuiltinSpec::parse(spec)
+                .and_then(|s| s.build())
+                .map_err(|e| anyhow!("{e}"))?
+        }
+        PluginKind::Openpi => {
+            let config = ClientConfig::from_manifest(&manifest).map_err(|e| anyhow!("{e}"))?;
+            Box::new(OpenpiClient::connect(config).map_err(|e| anyhow!("{}: {e}", manifest.name))?)
+        }
+        PluginKind::Process => Box::new(
+            openpi_wire::ProcessPlugin::spawn(&manifest)
+                .map_err(|e| anyhow!("{}: {e}", manifest.name))?,
+        ),
+    })
 }
 
 fn serve(
@@ -387,8 +414,32 @@ mod tests {
     }
 
     #[test]
+    fn manifests_build_their_policy() {
+        let dir = std::env::temp_dir().join(format!("usvla-policy-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("hold.toml");
+        let text = "name = \"hold\"\nkind = \"builtin\"\nbuiltin = \"scripted:circle\"\nchunk_length = 50\n\
+                    deadline_ms = 100\naction = { space = \"absolute_tcp_pose\", rotation = \"roll_pitch_yaw\" }\n";
+        std::fs::write(&path, text).unwrap();
+        let policy = policy_from_spec(&format!("manifest:{}", path.display())).unwrap();
+        assert_eq!(policy.info().name, "scripted:circle");
+        std::fs::write(&path, text.replace("chunk_length = 50", "chunk_length = 0")).unwrap();
+        let e = policy_from_spec(&format!("manifest:{}", path.display()))
+            .err()
+            .unwrap();
+        assert!(format!("{e:#}").contains("chunk_length"), "{e:#}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
     fn unknown_specs_are_one_line_errors() {
-        for spec in ["nonsense", "expert", "usvla:/tmp/w", "openpi://127.0.0.1:1"] {
+        for spec in [
+            "nonsense",
+            "expert",
+            "usvla:/tmp/w",
+            "openpi://127.0.0.1:1",
+            "manifest:/nonexistent.toml",
+        ] {
             let e = policy_from_spec(spec).err().unwrap();
             assert!(!format!("{e:#}").contains('\n'), "{e:#}");
         }
