@@ -100,7 +100,7 @@ pub fn run(args: PolicyArgs) -> Result<()> {
                 chunk_length,
                 repeat.max(1),
             )?;
-            println!("{}", serde_json::to_string_pretty(&report)?);
+            print_json(&report)?;
             if report["ok"] != Json::Bool(true) {
                 bail!("policy check failed: {}", first_failure(&report));
             }
@@ -133,8 +133,28 @@ pub fn policy_from_spec(spec: &str) -> Result<Box<dyn Policy>> {
             "policy spec {spec:?} is not available in `usvla policy` yet (it belongs to the sim / usvla-net crates)"
         );
     }
-    let built = BuiltinSpec::parse(spec).and_then(|s| s.build());
-    built.map_err(|e| anyhow!("{e}"))
+    match BuiltinSpec::parse(spec).and_then(|s| s.build()) {
+        Ok(policy) => Ok(policy),
+        Err(policy_builtin::BuiltinError::UnknownSpec(_)) => bail!(
+            "unknown policy spec {spec:?}: expected hold, scripted:NAME, adversarial:SEED[:ATTACKS], replay:FILE, \
+             manifest:FILE, openpi://HOST:PORT, openpi+wss://HOST:PORT, ws://... or wss://..."
+        ),
+        Err(e) => Err(anyhow!("{e}")),
+    }
+}
+
+/// Writes a JSON report to stdout; a closed pipe (`| head`) is not an error.
+fn print_json(report: &Json) -> Result<()> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    let written = serde_json::to_writer_pretty(&mut out, report)
+        .map_err(std::io::Error::from)
+        .and_then(|()| writeln!(out))
+        .and_then(|()| out.flush());
+    match written {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        other => other.context("cannot write the report"),
+    }
 }
 
 /// Builds the policy a plugin manifest describes: a built-in, a running openpi server, or a
