@@ -10,7 +10,7 @@
 use std::io::{self, Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
 use std::panic::{AssertUnwindSafe, catch_unwind};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -45,10 +45,13 @@ pub struct ServeConfig {
     pub handshake_timeout: Duration,
     /// Serve `wss` with this TLS configuration (see [`crate::transport::tls_server_config`]).
     pub tls: Option<Arc<rustls::ServerConfig>>,
+    /// Connections served at once; further ones get `503 Service Unavailable`.
+    pub max_connections: usize,
 }
 
 impl Default for ServeConfig {
-    /// US-VLA keys, no API key, `<f4` actions (as JAX servers send), 10 s handshake timeout.
+    /// US-VLA keys, no API key, `<f4` actions (as JAX servers send), 10 s handshake timeout,
+    /// plain `ws`, 32 connections.
     fn default() -> Self {
         Self {
             keys: ObservationKeys::default(),
@@ -57,6 +60,7 @@ impl Default for ServeConfig {
             limits: Limits::default(),
             handshake_timeout: Duration::from_secs(10),
             tls: None,
+            max_connections: 32,
         }
     }
 }
@@ -67,6 +71,7 @@ struct Shared {
     metadata: Vec<u8>,
     stop: AtomicBool,
     requests: AtomicU64,
+    active: AtomicUsize,
 }
 
 /// A bound, not yet running server.
@@ -90,6 +95,7 @@ impl PolicyServer {
             metadata,
             stop: AtomicBool::new(false),
             requests: AtomicU64::new(0),
+            active: AtomicUsize::new(0),
         });
         Ok(Self { listener, shared })
     }
@@ -106,19 +112,34 @@ impl PolicyServer {
                 break;
             }
             match stream {
-                Ok(stream) => {
+                Ok(mut stream) => {
                     let shared = Arc::clone(&self.shared);
+                    if shared.active.fetch_add(1, Ordering::SeqCst) >= shared.config.max_connections
+                    {
+                        shared.active.fetch_sub(1, Ordering::SeqCst);
+                        let _ = stream.set_write_timeout(Some(Duration::from_secs(1)));
+                        let _ = stream.write_all(
+                            b"HTTP/1.1 503 Service Unavailable\r\nContent-Length: 0\r\nConnection: close\r\n\r\n",
+                        );
+                        continue;
+                    }
                     let peer = stream
                         .peer_addr()
                         .map(|a| a.to_string())
                         .unwrap_or_default();
-                    std::thread::Builder::new()
+                    let worker = Arc::clone(&shared);
+                    let spawned = std::thread::Builder::new()
                         .name(format!("openpi-conn-{peer}"))
                         .spawn(move || {
-                            if let Err(e) = handle(stream, &shared) {
+                            if let Err(e) = handle(stream, &worker) {
                                 tracing::debug!(%peer, error = %e, "connection ended");
                             }
-                        })?;
+                            worker.active.fetch_sub(1, Ordering::SeqCst);
+                        });
+                    if let Err(e) = spawned {
+                        shared.active.fetch_sub(1, Ordering::SeqCst);
+                        tracing::warn!(error = %e, "cannot start a connection thread");
+                    }
                 }
                 Err(e) => tracing::warn!(error = %e, "accept failed"),
             }

@@ -393,3 +393,30 @@ fn wss_with_rustls_round_trips_and_checks_the_certificate() {
     assert_eq!(c.infer(&observation()).unwrap().actions.len(), 50);
     assert!(transport::tls_server_config(b"junk", key_pem.as_bytes()).is_err());
 }
+
+#[test]
+fn connections_beyond_the_cap_get_503() {
+    let config = ServeConfig {
+        max_connections: 1,
+        ..ServeConfig::default()
+    };
+    let (server, _) = serve("capped", false, config);
+    let mut first = OpenpiClient::connect(client(&server.url())).unwrap();
+    let mut second = client(&server.url());
+    second.backoff.attempts = 1;
+    let err = OpenpiClient::connect(second)
+        .err()
+        .expect("second connection must be refused");
+    assert!(err.to_string().contains("503"), "{err}");
+    first.infer(&observation()).unwrap();
+    drop(first);
+    // The slot frees once the first connection's thread notices the close.
+    let deadline = Instant::now() + Duration::from_secs(3);
+    loop {
+        match OpenpiClient::connect(client(&server.url())) {
+            Ok(_) => break,
+            Err(_) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(50)),
+            Err(e) => panic!("slot never freed: {e}"),
+        }
+    }
+}
