@@ -31,7 +31,10 @@ fn down_chunk(start: [f64; 3], dz: f64) -> Vec<Pose> {
 
 /// A Clarabel solver set up once on the exported problem; each `solve()` starts from
 /// Clarabel's default point, so repeated solves time the raw solve alone.
-fn raw_solver(qp: &ExportedQp, settings: &clarabel::solver::DefaultSettings<f64>) -> DefaultSolver<f64> {
+fn raw_solver(
+    qp: &ExportedQp,
+    settings: &clarabel::solver::DefaultSettings<f64>,
+) -> DefaultSolver<f64> {
     DefaultSolver::new(&qp.p, &qp.q, &qp.a, &qp.b, &qp.cones, settings.clone()).expect("setup")
 }
 

@@ -23,6 +23,8 @@ enum Command {
     /// The safety filter as a command-line tool.
     #[command(subcommand)]
     Safety(commands::safety::SafetyCommand),
+    /// Policy plugins: serve and check openpi-compatible policy servers.
+    Policy(commands::policy::PolicyArgs),
     /// The virtual patient: render its images.
     #[command(subcommand)]
     Sim(commands::sim::SimCommand),
@@ -30,13 +32,16 @@ enum Command {
 
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Demo(args) => commands::demo::run(&args),
         Command::Safety(command) => commands::safety::run(command),
+        Command::Policy(args) => commands::policy::run(args).map(|()| ExitCode::SUCCESS),
         Command::Sim(command) => commands::sim::run(command).map(|()| ExitCode::SUCCESS),
     };
     match result {

@@ -4,11 +4,21 @@
 //! returns is untrusted: [`ActionChunk::validate`] is the first gate it passes (shape,
 //! finiteness, bounded magnitude) before the safety filter ever sees it.
 //!
+//! The crate also holds the plugin [`manifest`], the [`rotation`] conventions and their
+//! conversions, and the full output check with angle unwrapping ([`validate`]).
+//!
 //! This crate must never depend on the robot, the safety filter or the supervisor: policies
 //! are plugins and the supervisor maps their conventions onto its own types.
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
+
+pub mod manifest;
+pub mod rotation;
+pub mod validate;
+
+pub use manifest::{ManifestError, ObservationKeys, PluginKind, PluginManifest};
+pub use validate::OutputCheck;
 
 /// How the rotational part of a pose action is encoded.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -44,6 +54,7 @@ pub enum ActionSpace {
 
 /// The action layout a policy declares: space, rotation convention and row width.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ActionConvention {
     /// Absolute or incremental poses.
     pub space: ActionSpace,
@@ -226,7 +237,16 @@ pub enum PolicyError {
         /// Bound it broke.
         bound: f64,
     },
-    /// The policy failed to produce an answer (crash, transport, deadline).
+    /// The output is not in the declared convention (space, rotation encoding, unit norm).
+    #[error("wrong convention: {0}")]
+    Convention(String),
+    /// No answer arrived within the per-request deadline.
+    #[error("no reply within the {deadline_ms} ms deadline")]
+    Deadline {
+        /// The deadline that passed, milliseconds.
+        deadline_ms: u64,
+    },
+    /// The policy failed to produce an answer (crash, transport).
     #[error("policy failed: {0}")]
     Failed(String),
 }

@@ -1,5 +1,6 @@
 //! One module per `usvla` subcommand.
 
 pub mod demo;
+pub mod policy;
 pub mod safety;
 pub mod sim;
