@@ -16,7 +16,11 @@ pub struct ContactSample {
 impl ContactSample {
     /// No contact at all.
     pub fn free() -> Self {
-        Self { force_n: Vector3::zeros(), torque_n_m: Vector3::zeros(), in_contact: false }
+        Self {
+            force_n: Vector3::zeros(),
+            torque_n_m: Vector3::zeros(),
+            in_contact: false,
+        }
     }
 }
 
@@ -24,7 +28,12 @@ impl ContactSample {
 /// [`SpringPlane`]. Implementations must be deterministic for a given call sequence.
 pub trait Environment: Send {
     /// Contact wrench at the TCP for a pose and TCP linear velocity at robot time `time_s`.
-    fn contact(&mut self, tcp_pose: &Isometry3<f64>, tcp_velocity_m_s: &Vector3<f64>, time_s: f64) -> ContactSample;
+    fn contact(
+        &mut self,
+        tcp_pose: &Isometry3<f64>,
+        tcp_velocity_m_s: &Vector3<f64>,
+        time_s: f64,
+    ) -> ContactSample;
 }
 
 /// A horizontal linear spring-damper plane at height `surface_z_m`: pressing the TCP below it
@@ -40,13 +49,23 @@ pub struct SpringPlane {
 }
 
 impl Environment for SpringPlane {
-    fn contact(&mut self, tcp_pose: &Isometry3<f64>, tcp_velocity_m_s: &Vector3<f64>, _time_s: f64) -> ContactSample {
+    fn contact(
+        &mut self,
+        tcp_pose: &Isometry3<f64>,
+        tcp_velocity_m_s: &Vector3<f64>,
+        _time_s: f64,
+    ) -> ContactSample {
         let indentation_m = self.surface_z_m - tcp_pose.translation.vector.z;
         if indentation_m <= 0.0 {
             return ContactSample::free();
         }
-        let push_n = (self.stiffness_n_m * indentation_m - self.damping_n_s_m * tcp_velocity_m_s.z).max(0.0);
-        ContactSample { force_n: Vector3::new(0.0, 0.0, push_n), torque_n_m: Vector3::zeros(), in_contact: true }
+        let push_n =
+            (self.stiffness_n_m * indentation_m - self.damping_n_s_m * tcp_velocity_m_s.z).max(0.0);
+        ContactSample {
+            force_n: Vector3::new(0.0, 0.0, push_n),
+            torque_n_m: Vector3::zeros(),
+            in_contact: true,
+        }
     }
 }
 
@@ -57,10 +76,17 @@ mod tests {
 
     #[test]
     fn spring_plane_pushes_back_only_when_pressed() {
-        let mut plane = SpringPlane { surface_z_m: 0.1, stiffness_n_m: 1000.0, damping_n_s_m: 0.0 };
+        let mut plane = SpringPlane {
+            surface_z_m: 0.1,
+            stiffness_n_m: 1000.0,
+            damping_n_s_m: 0.0,
+        };
         let above = Isometry3::from_parts(Translation3::new(0.0, 0.0, 0.2), Default::default());
         let pressed = Isometry3::from_parts(Translation3::new(0.0, 0.0, 0.09), Default::default());
-        assert_eq!(plane.contact(&above, &Vector3::zeros(), 0.0), ContactSample::free());
+        assert_eq!(
+            plane.contact(&above, &Vector3::zeros(), 0.0),
+            ContactSample::free()
+        );
         let sample = plane.contact(&pressed, &Vector3::zeros(), 0.0);
         assert!(sample.in_contact);
         assert!((sample.force_n.z - 10.0).abs() < 1e-9);

@@ -1,11 +1,13 @@
-//! The UR7e side of the supervisor: what the robot twin needs from the world it touches.
+//! The UR7e side of the supervisor: kinematics from the shipped URDF, the RTDE client, our URScript
+//! control program and its register contract, the 500 Hz driver, and a twin of the robot that
+//! speaks the same protocols (RTDE, secondary interface, dashboard) over real sockets.
 //!
-//! At this stage the crate holds the twin's [`Environment`] contract (the contact wrench the
-//! twin's force sensor reads) and the spring plane used by tests. Kinematics, the RTDE client,
-//! the URScript control program, the driver and the twin server arrive with issue 3.
-//!
-//! This crate must never move the arm with anything but a `safety_qp::VerifiedCommand`.
+//! This crate must never move the arm with anything but a `safety_qp::VerifiedCommand`: the
+//! driver's only motion API takes one, and the driver's own motions are limited to stopping and
+//! backing off along the probe axis.
 
 mod environment;
+pub mod kinematics;
+pub mod rtde;
 
 pub use environment::{ContactSample, Environment, SpringPlane};

@@ -73,7 +73,12 @@ pub struct Image {
 
 impl Image {
     /// Builds an image, checking that the buffer length matches the shape.
-    pub fn new(height: usize, width: usize, channels: usize, data: Vec<u8>) -> Result<Self, PolicyError> {
+    pub fn new(
+        height: usize,
+        width: usize,
+        channels: usize,
+        data: Vec<u8>,
+    ) -> Result<Self, PolicyError> {
         let expected = height
             .checked_mul(width)
             .and_then(|n| n.checked_mul(channels))
@@ -84,7 +89,12 @@ impl Image {
                 data.len()
             )));
         }
-        Ok(Self { height, width, channels, data })
+        Ok(Self {
+            height,
+            width,
+            channels,
+            data,
+        })
     }
 }
 
@@ -151,11 +161,23 @@ impl ActionChunk {
             }
             for (col, value) in row.iter().enumerate() {
                 if !value.is_finite() {
-                    return Err(PolicyError::NonFinite { row: row_index, col });
+                    return Err(PolicyError::NonFinite {
+                        row: row_index,
+                        col,
+                    });
                 }
-                let bound = if col < 3 { bounds.max_abs_translation_m } else { bounds.max_abs_rotation };
+                let bound = if col < 3 {
+                    bounds.max_abs_translation_m
+                } else {
+                    bounds.max_abs_rotation
+                };
                 if value.abs() > bound {
-                    return Err(PolicyError::Magnitude { row: row_index, col, value: *value, bound });
+                    return Err(PolicyError::Magnitude {
+                        row: row_index,
+                        col,
+                        value: *value,
+                        bound,
+                    });
                 }
             }
         }
@@ -224,29 +246,56 @@ mod tests {
     use super::*;
 
     fn convention() -> ActionConvention {
-        ActionConvention { space: ActionSpace::AbsoluteTcpPose, rotation: RotationConvention::RollPitchYaw }
+        ActionConvention {
+            space: ActionSpace::AbsoluteTcpPose,
+            rotation: RotationConvention::RollPitchYaw,
+        }
     }
 
     fn bounds() -> ChunkBounds {
-        ChunkBounds { length: 2, max_abs_translation_m: 2.0, max_abs_rotation: 7.0 }
+        ChunkBounds {
+            length: 2,
+            max_abs_translation_m: 2.0,
+            max_abs_rotation: 7.0,
+        }
     }
 
     #[test]
     fn a_well_formed_chunk_passes() {
-        let chunk = ActionChunk { observation_tick: 3, convention: convention(), actions: vec![vec![0.1; 6]; 2] };
+        let chunk = ActionChunk {
+            observation_tick: 3,
+            convention: convention(),
+            actions: vec![vec![0.1; 6]; 2],
+        };
         assert_eq!(chunk.validate(&bounds()), Ok(()));
     }
 
     #[test]
     fn bad_chunks_are_refused_with_the_reason() {
-        let mut chunk = ActionChunk { observation_tick: 3, convention: convention(), actions: vec![vec![0.1; 6]; 3] };
-        assert!(matches!(chunk.validate(&bounds()), Err(PolicyError::Shape(_))));
+        let mut chunk = ActionChunk {
+            observation_tick: 3,
+            convention: convention(),
+            actions: vec![vec![0.1; 6]; 3],
+        };
+        assert!(matches!(
+            chunk.validate(&bounds()),
+            Err(PolicyError::Shape(_))
+        ));
         chunk.actions = vec![vec![0.1; 5], vec![0.1; 6]];
-        assert!(matches!(chunk.validate(&bounds()), Err(PolicyError::Shape(_))));
+        assert!(matches!(
+            chunk.validate(&bounds()),
+            Err(PolicyError::Shape(_))
+        ));
         chunk.actions = vec![vec![0.1; 6], vec![0.1, f64::NAN, 0.1, 0.1, 0.1, 0.1]];
-        assert_eq!(chunk.validate(&bounds()), Err(PolicyError::NonFinite { row: 1, col: 1 }));
+        assert_eq!(
+            chunk.validate(&bounds()),
+            Err(PolicyError::NonFinite { row: 1, col: 1 })
+        );
         chunk.actions = vec![vec![0.1; 6], vec![0.1, 0.1, 0.1, 9.0, 0.1, 0.1]];
-        assert!(matches!(chunk.validate(&bounds()), Err(PolicyError::Magnitude { row: 1, col: 3, .. })));
+        assert!(matches!(
+            chunk.validate(&bounds()),
+            Err(PolicyError::Magnitude { row: 1, col: 3, .. })
+        ));
     }
 
     #[test]
