@@ -6,8 +6,10 @@
 //! driver's only motion API takes one, and the driver's own motions are limited to stopping and
 //! backing off along the probe axis.
 
+pub mod contract;
 mod environment;
 pub mod kinematics;
 pub mod rtde;
+pub mod twin;
 
 pub use environment::{ContactSample, Environment, SpringPlane};

@@ -1,0 +1,622 @@
+//! The simulated controller: joint servo dynamics, the robot's own protective stop, robot and
+//! safety modes, RTDE registers, and the emulation of our control program's contract.
+
+use nalgebra::{Isometry3, Vector3, Vector6};
+
+use super::TwinConfig;
+use crate::contract::{self, Mode, Status};
+use crate::environment::Environment;
+use crate::kinematics::{Joints, Ur7e, pose_to_ur};
+use crate::rtde::protocol::{FieldType, Value};
+
+/// Robot modes (RTDE `robot_mode`).
+pub mod robot_mode {
+    /// Power off.
+    pub const POWER_OFF: i32 = 3;
+    /// Powered, brakes engaged.
+    pub const IDLE: i32 = 5;
+    /// Powered, brakes released.
+    pub const RUNNING: i32 = 7;
+}
+
+/// Safety modes (RTDE `safety_mode` and `safety_status`).
+pub mod safety_mode {
+    /// Normal.
+    pub const NORMAL: i32 = 1;
+    /// Protective stop.
+    pub const PROTECTIVE_STOP: i32 = 3;
+}
+
+/// Runtime states (RTDE `runtime_state`).
+pub mod runtime_state {
+    /// No program running.
+    pub const STOPPED: u32 = 1;
+    /// Program running.
+    pub const PLAYING: u32 = 2;
+}
+
+/// Seconds a protective stop must last before it may be unlocked.
+pub const PROTECTIVE_UNLOCK_DELAY_S: f64 = 5.0;
+
+/// Something that happened in the twin, stamped with robot time.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct TwinEvent {
+    /// Robot time, s.
+    pub time_s: f64,
+    /// What happened.
+    pub what: String,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Motion {
+    /// Holding position (brakes or position control at rest).
+    Hold,
+    /// `servoj` to a target.
+    Servo { target: Joints },
+    /// Decelerating to rest at `decel_rad_s2`.
+    Stopping { decel_rad_s2: f64 },
+}
+
+/// State of our program's emulation.
+#[derive(Clone, Debug)]
+struct Program {
+    status: Status,
+    last_heartbeat: i32,
+    quiet_cycles: u32,
+}
+
+/// The simulated robot controller.
+pub struct Robot {
+    cfg: TwinConfig,
+    kin: Ur7e,
+    env: Box<dyn Environment>,
+    /// Robot time, s.
+    pub time_s: f64,
+    /// Cycles done.
+    pub cycle: u64,
+    q: Joints,
+    qd: Joints,
+    target_q: Joints,
+    target_qd: Joints,
+    motion: Motion,
+    /// RTDE robot mode.
+    pub robot_mode: i32,
+    /// RTDE safety mode.
+    pub safety_mode: i32,
+    protective_since_s: Option<f64>,
+    program: Option<Program>,
+    /// Loaded program accepted from the secondary interface (restarted by dashboard `play`).
+    pub program_loaded: bool,
+    in_int: [i32; 48],
+    in_double: [f64; 48],
+    in_bits: u128,
+    out_int: [i32; 48],
+    out_double: [f64; 48],
+    out_bits: u128,
+    speed_slider: f64,
+    raw_wrench: Vector6<f64>,
+    ft_offset: Vector6<f64>,
+    tcp_pose: Isometry3<f64>,
+    tcp_speed: Vector6<f64>,
+    events: Vec<TwinEvent>,
+    messages: Vec<String>,
+}
+
+fn parse_register(name: &str, prefix: &str) -> Option<usize> {
+    let n: usize = name.strip_prefix(prefix)?.parse().ok()?;
+    Some(n)
+}
+
+impl Robot {
+    /// A robot at the configured initial joints.
+    pub fn new(cfg: TwinConfig, env: Box<dyn Environment>) -> Self {
+        let kin = Ur7e::with_probe(&cfg.tool);
+        let q = cfg.initial_q_rad;
+        let mut r = Self {
+            kin,
+            env,
+            time_s: 0.0,
+            cycle: 0,
+            q,
+            qd: [0.0; 6],
+            target_q: q,
+            target_qd: [0.0; 6],
+            motion: Motion::Hold,
+            robot_mode: if cfg.powered_on {
+                robot_mode::RUNNING
+            } else {
+                robot_mode::POWER_OFF
+            },
+            safety_mode: safety_mode::NORMAL,
+            protective_since_s: None,
+            program: None,
+            program_loaded: false,
+            in_int: [0; 48],
+            in_double: [0.0; 48],
+            in_bits: 0,
+            out_int: [0; 48],
+            out_double: [0.0; 48],
+            out_bits: 0,
+            speed_slider: 1.0,
+            raw_wrench: Vector6::zeros(),
+            ft_offset: Vector6::zeros(),
+            tcp_pose: Isometry3::identity(),
+            tcp_speed: Vector6::zeros(),
+            events: Vec::new(),
+            messages: Vec::new(),
+            cfg,
+        };
+        r.update_sensors();
+        r
+    }
+
+    fn event(&mut self, what: impl Into<String>) {
+        let what = what.into();
+        tracing::info!(time_s = self.time_s, %what, "twin");
+        self.events.push(TwinEvent {
+            time_s: self.time_s,
+            what,
+        });
+    }
+
+    /// Events so far.
+    pub fn events(&self) -> &[TwinEvent] {
+        &self.events
+    }
+
+    /// Text messages for RTDE clients (drained).
+    pub fn take_messages(&mut self) -> Vec<String> {
+        std::mem::take(&mut self.messages)
+    }
+
+    /// Queue a text message for RTDE clients.
+    pub fn message(&mut self, text: impl Into<String>) {
+        self.messages.push(text.into());
+    }
+
+    /// Actual joints.
+    pub fn q(&self) -> Joints {
+        self.q
+    }
+
+    /// Actual joint speeds.
+    pub fn qd(&self) -> Joints {
+        self.qd
+    }
+
+    /// TCP pose (base frame).
+    pub fn tcp_pose(&self) -> Isometry3<f64> {
+        self.tcp_pose
+    }
+
+    /// Raw contact wrench (before F/T zeroing), base frame.
+    pub fn raw_wrench(&self) -> Vector6<f64> {
+        self.raw_wrench
+    }
+
+    /// The program's status register.
+    pub fn program_status(&self) -> Status {
+        Status::from_code(self.out_int[contract::OUT_STATUS])
+    }
+
+    /// Whether our program is running.
+    pub fn program_running(&self) -> bool {
+        self.program.is_some()
+    }
+
+    fn tcp_force_reported(&self) -> Vector6<f64> {
+        let bias = Vector6::from_row_slice(&self.cfg.ft_bias);
+        self.raw_wrench + bias - self.ft_offset
+    }
+
+    /// Start our program (already validated). Refused unless the robot runs normally.
+    pub fn start_program(&mut self) -> Result<(), String> {
+        if self.robot_mode != robot_mode::RUNNING {
+            return Err(format!(
+                "robot is not running (robot mode {})",
+                self.robot_mode
+            ));
+        }
+        if self.safety_mode != safety_mode::NORMAL {
+            return Err(format!(
+                "robot is not in normal safety mode (safety mode {})",
+                self.safety_mode
+            ));
+        }
+        self.program_loaded = true;
+        self.out_int[contract::OUT_CONTRACT] = contract::CONTRACT_VERSION;
+        self.out_int[contract::OUT_STATUS] = Status::Ready.code();
+        self.program = Some(Program {
+            status: Status::Ready,
+            last_heartbeat: self.in_int[contract::IN_HEARTBEAT],
+            quiet_cycles: 0,
+        });
+        self.motion = Motion::Hold;
+        self.event("program usvla_servo started");
+        Ok(())
+    }
+
+    /// Stop the running program (dashboard `stop`, a new upload, a protective stop).
+    pub fn stop_program(&mut self, why: &str) {
+        if self.program.take().is_some() {
+            self.event(format!("program stopped: {why}"));
+        }
+        if !matches!(self.motion, Motion::Hold) {
+            self.motion = Motion::Stopping {
+                decel_rad_s2: contract::STOP_DECEL_RAD_S2,
+            };
+        }
+    }
+
+    /// Dashboard `power on`.
+    pub fn power_on(&mut self) {
+        if self.robot_mode == robot_mode::POWER_OFF {
+            self.robot_mode = robot_mode::IDLE;
+            self.event("powered on");
+        }
+    }
+
+    /// Dashboard `power off`.
+    pub fn power_off(&mut self) {
+        self.stop_program("power off");
+        self.robot_mode = robot_mode::POWER_OFF;
+        self.qd = [0.0; 6];
+        self.motion = Motion::Hold;
+        self.event("powered off");
+    }
+
+    /// Dashboard `brake release`.
+    pub fn brake_release(&mut self) -> bool {
+        if self.robot_mode == robot_mode::IDLE {
+            self.robot_mode = robot_mode::RUNNING;
+            self.event("brakes released");
+            true
+        } else {
+            self.robot_mode == robot_mode::RUNNING
+        }
+    }
+
+    /// Dashboard `unlock protective stop`: refused before 5 s have passed.
+    pub fn unlock_protective_stop(&mut self) -> Result<(), String> {
+        match self.protective_since_s {
+            None => Ok(()),
+            Some(t) if self.time_s - t < PROTECTIVE_UNLOCK_DELAY_S => {
+                Err("Cannot unlock protective stop until 5s after occurrence. Always inspect cause of protective stop before unlocking".into())
+            }
+            Some(_) => {
+                self.protective_since_s = None;
+                self.safety_mode = safety_mode::NORMAL;
+                self.event("protective stop unlocked");
+                Ok(())
+            }
+        }
+    }
+
+    fn protective_stop(&mut self, why: String) {
+        if self.safety_mode == safety_mode::PROTECTIVE_STOP {
+            return;
+        }
+        self.safety_mode = safety_mode::PROTECTIVE_STOP;
+        self.protective_since_s = Some(self.time_s);
+        self.event(format!("protective stop: {why}"));
+        self.message(format!("C153A0: Protective stop: {why}"));
+        self.stop_program("protective stop");
+        self.motion = Motion::Stopping {
+            decel_rad_s2: self.cfg.protective_decel_rad_s2,
+        };
+    }
+
+    /// Apply an RTDE input value by name. The server has already checked the name and type.
+    pub fn set_input(&mut self, name: &str, value: Value) {
+        if let Some(i) = parse_register(name, "input_int_register_") {
+            if let Value::Int32(v) = value {
+                self.in_int[i] = v;
+            }
+        } else if let Some(i) = parse_register(name, "input_double_register_") {
+            if let Value::Double(v) = value {
+                self.in_double[i] = v;
+            }
+        } else if let Some(i) = parse_register(name, "input_bit_register_") {
+            if let Value::Bool(b) = value {
+                self.in_bits = (self.in_bits & !(1u128 << i)) | (u128::from(b) << i);
+            }
+        } else if let ("input_bit_registers0_to_31", Value::Uint32(v)) = (name, value) {
+            self.in_bits = (self.in_bits & !0xffff_ffffu128) | u128::from(v);
+        } else if let ("speed_slider_fraction", Value::Double(v)) = (name, value)
+            && v.is_finite()
+        {
+            self.speed_slider = v.clamp(0.0, 1.0);
+        }
+    }
+
+    /// Type of an RTDE input name, `None` when the twin has no such input.
+    pub fn input_type(name: &str) -> Option<FieldType> {
+        let reg = |p: &str, range: std::ops::RangeInclusive<usize>| {
+            parse_register(name, p).filter(|i| range.contains(i))
+        };
+        if reg("input_int_register_", 0..=47).is_some() {
+            Some(FieldType::Int32)
+        } else if reg("input_double_register_", 0..=47).is_some() {
+            Some(FieldType::Double)
+        } else if reg("input_bit_register_", 64..=127).is_some() {
+            Some(FieldType::Bool)
+        } else {
+            match name {
+                "input_bit_registers0_to_31" | "speed_slider_mask" => Some(FieldType::Uint32),
+                "speed_slider_fraction" => Some(FieldType::Double),
+                _ => None,
+            }
+        }
+    }
+
+    /// Type of an RTDE output name, `None` when the twin does not serve it.
+    pub fn output_type(name: &str) -> Option<FieldType> {
+        if let Some(t) = Self::input_type(name) {
+            return (name != "speed_slider_mask").then_some(t);
+        }
+        let reg = |p: &str, range: std::ops::RangeInclusive<usize>| {
+            parse_register(name, p).filter(|i| range.contains(i))
+        };
+        if reg("output_int_register_", 0..=47).is_some() {
+            return Some(FieldType::Int32);
+        }
+        if reg("output_double_register_", 0..=47).is_some() {
+            return Some(FieldType::Double);
+        }
+        if reg("output_bit_register_", 64..=127).is_some() {
+            return Some(FieldType::Bool);
+        }
+        Some(match name {
+            "timestamp" | "speed_scaling" | "target_speed_fraction" => FieldType::Double,
+            "actual_q" | "actual_qd" | "target_q" | "target_qd" | "actual_TCP_pose"
+            | "actual_TCP_speed" | "actual_TCP_force" | "target_TCP_pose" | "target_TCP_speed"
+            | "ft_raw_wrench" => FieldType::Vector6d,
+            "robot_mode" | "safety_mode" | "safety_status" => FieldType::Int32,
+            "joint_mode" => FieldType::Vector6Int32,
+            "runtime_state"
+            | "robot_status_bits"
+            | "safety_status_bits"
+            | "output_bit_registers0_to_31" => FieldType::Uint32,
+            _ => return None,
+        })
+    }
+
+    /// Current value of an output name (must satisfy [`Self::output_type`]).
+    pub fn output_value(&self, name: &str) -> Value {
+        if let Some(i) = parse_register(name, "output_int_register_") {
+            return Value::Int32(self.out_int[i]);
+        }
+        if let Some(i) = parse_register(name, "output_double_register_") {
+            return Value::Double(self.out_double[i]);
+        }
+        if let Some(i) = parse_register(name, "output_bit_register_") {
+            return Value::Bool(self.out_bits >> i & 1 == 1);
+        }
+        if let Some(i) = parse_register(name, "input_int_register_") {
+            return Value::Int32(self.in_int[i]);
+        }
+        if let Some(i) = parse_register(name, "input_double_register_") {
+            return Value::Double(self.in_double[i]);
+        }
+        if let Some(i) = parse_register(name, "input_bit_register_") {
+            return Value::Bool(self.in_bits >> i & 1 == 1);
+        }
+        let v6 = |v: &Vector6<f64>| Value::Vector6d([v[0], v[1], v[2], v[3], v[4], v[5]]);
+        match name {
+            "timestamp" => Value::Double(self.time_s),
+            "speed_scaling" => Value::Double(if self.safety_mode == safety_mode::NORMAL {
+                1.0
+            } else {
+                0.0
+            }),
+            "target_speed_fraction" => Value::Double(self.speed_slider),
+            "actual_q" => Value::Vector6d(self.q),
+            "actual_qd" => Value::Vector6d(self.qd),
+            "target_q" => Value::Vector6d(self.target_q),
+            "target_qd" => Value::Vector6d(self.target_qd),
+            "actual_TCP_pose" => Value::Vector6d(pose_to_ur(&self.tcp_pose)),
+            "target_TCP_pose" => Value::Vector6d(pose_to_ur(&self.kin.fk(&self.target_q))),
+            "actual_TCP_speed" => v6(&self.tcp_speed),
+            "target_TCP_speed" => {
+                v6(&(self.kin.jacobian(&self.target_q) * Vector6::from_row_slice(&self.target_qd)))
+            }
+            "actual_TCP_force" => v6(&self.tcp_force_reported()),
+            "ft_raw_wrench" => v6(&(self.raw_wrench + Vector6::from_row_slice(&self.cfg.ft_bias))),
+            "robot_mode" => Value::Int32(self.robot_mode),
+            "safety_mode" | "safety_status" => Value::Int32(self.safety_mode),
+            // Joint mode 253 is RUNNING, 255 IDLE (brakes), 239 POWER_OFF.
+            "joint_mode" => Value::Vector6Int32(
+                [match self.robot_mode {
+                    robot_mode::RUNNING => 253,
+                    robot_mode::IDLE => 255,
+                    _ => 239,
+                }; 6],
+            ),
+            "runtime_state" => Value::Uint32(if self.program.is_some() {
+                runtime_state::PLAYING
+            } else {
+                runtime_state::STOPPED
+            }),
+            "robot_status_bits" => Value::Uint32(
+                u32::from(self.robot_mode >= robot_mode::IDLE)
+                    | (u32::from(self.program.is_some()) << 1),
+            ),
+            "safety_status_bits" => Value::Uint32(match self.safety_mode {
+                safety_mode::NORMAL => 1,
+                safety_mode::PROTECTIVE_STOP => (1 << 2) | (1 << 10),
+                _ => 1 << 10,
+            }),
+            "input_bit_registers0_to_31" => Value::Uint32((self.in_bits & 0xffff_ffff) as u32),
+            "output_bit_registers0_to_31" => Value::Uint32((self.out_bits & 0xffff_ffff) as u32),
+            "speed_slider_fraction" => Value::Double(self.speed_slider),
+            _ => Value::Double(f64::NAN),
+        }
+    }
+
+    /// The emulation of one cycle of `usvla_servo.script` (same checks in the same order).
+    fn run_program(&mut self) {
+        let Some(mut p) = self.program.take() else {
+            return;
+        };
+        let hb = self.in_int[contract::IN_HEARTBEAT];
+        let mode = Mode::from_code(self.in_int[contract::IN_MODE]);
+        let limit_n = self.in_double[contract::IN_REFLEX_FORCE_N];
+        if hb != p.last_heartbeat {
+            p.last_heartbeat = hb;
+            p.quiet_cycles = 0;
+        } else {
+            p.quiet_cycles += 1;
+        }
+        self.out_int[contract::OUT_HEARTBEAT_ECHO] = hb;
+        let f = self.tcp_force_reported();
+        let force_n = Vector3::new(f[0], f[1], f[2]).norm();
+        let latched = p.status.is_latched_stop();
+        let stop = Motion::Stopping {
+            decel_rad_s2: contract::STOP_DECEL_RAD_S2,
+        };
+        let mut event = None;
+        if p.quiet_cycles >= contract::WATCHDOG_CYCLES {
+            if p.status != Status::Watchdog {
+                p.status = Status::Watchdog;
+                self.motion = stop;
+                event = Some("program watchdog stop".to_string());
+            }
+        } else if limit_n > 0.0 && force_n > limit_n && !latched {
+            p.status = Status::Reflex;
+            self.motion = stop;
+            event = Some(format!("program force reflex stop at {force_n:.1} N"));
+        } else if latched {
+            if mode == Mode::Hold {
+                p.status = Status::Ready;
+                event = Some("program re-armed".to_string());
+            }
+        } else if mode == Mode::Servo {
+            let target: Joints =
+                std::array::from_fn(|i| self.in_double[contract::IN_Q_TARGET_FIRST + i]);
+            let step = target
+                .iter()
+                .zip(&self.target_q)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
+            let finite = target.iter().all(|x| x.is_finite()) && limit_n.is_finite();
+            if !finite || step > contract::MAX_STEP_RAD || limit_n <= 0.0 {
+                p.status = Status::BadTarget;
+                self.motion = stop;
+                event = Some(format!(
+                    "program refused target (step {step:.4} rad, threshold {limit_n} N)"
+                ));
+            } else {
+                p.status = Status::Servoing;
+                self.motion = Motion::Servo { target };
+            }
+        } else if mode == Mode::ZeroFt {
+            if p.status == Status::Servoing {
+                self.motion = stop;
+            }
+            if p.status != Status::FtZeroed {
+                self.ft_offset = self.raw_wrench + Vector6::from_row_slice(&self.cfg.ft_bias);
+                p.status = Status::FtZeroed;
+                event = Some("F/T sensor zeroed".to_string());
+            }
+        } else {
+            if p.status == Status::Servoing {
+                self.motion = stop;
+            }
+            p.status = Status::Ready;
+        }
+        self.out_int[contract::OUT_STATUS] = p.status.code();
+        self.program = Some(p);
+        if let Some(e) = event {
+            self.event(e);
+        }
+    }
+
+    fn update_sensors(&mut self) {
+        self.tcp_pose = self.kin.fk(&self.q);
+        self.tcp_speed = self.kin.jacobian(&self.q) * Vector6::from_row_slice(&self.qd);
+        let v = Vector3::new(self.tcp_speed[0], self.tcp_speed[1], self.tcp_speed[2]);
+        let c = self.env.contact(&self.tcp_pose, &v, self.time_s);
+        let finite = c
+            .force_n
+            .iter()
+            .chain(c.torque_n_m.iter())
+            .all(|x| x.is_finite());
+        self.raw_wrench = if finite {
+            Vector6::new(
+                c.force_n.x,
+                c.force_n.y,
+                c.force_n.z,
+                c.torque_n_m.x,
+                c.torque_n_m.y,
+                c.torque_n_m.z,
+            )
+        } else {
+            Vector6::zeros()
+        };
+    }
+
+    /// Advance one 2 ms cycle.
+    pub fn step(&mut self) {
+        let dt = self.cfg.cycle_s();
+        if self.robot_mode == robot_mode::RUNNING && self.safety_mode == safety_mode::NORMAL {
+            self.run_program();
+        }
+        let limits = *self.kin.limits();
+        let acc = self.cfg.joint_acceleration_rad_s2;
+        let prev_target = self.target_q;
+        match self.motion {
+            Motion::Hold => {
+                self.qd = [0.0; 6];
+                self.target_q = self.q;
+            }
+            Motion::Servo { target } => {
+                let lookahead = self.cfg.servo_lookahead_s;
+                for i in 0..6 {
+                    let feedforward = (target[i] - prev_target[i]) / dt;
+                    let wanted = (feedforward + (target[i] - self.q[i]) / lookahead)
+                        .clamp(-limits[i].velocity_rad_s, limits[i].velocity_rad_s)
+                        * self.speed_slider;
+                    self.qd[i] += (wanted - self.qd[i]).clamp(-acc * dt, acc * dt);
+                    self.q[i] += self.qd[i] * dt;
+                }
+                self.target_q = target;
+            }
+            Motion::Stopping { decel_rad_s2 } => {
+                let speed = self.qd.iter().map(|v| v.abs()).fold(0.0, f64::max);
+                if speed <= decel_rad_s2 * dt {
+                    self.qd = [0.0; 6];
+                    self.motion = Motion::Hold;
+                } else {
+                    // Scale all joints together so the path is kept while braking.
+                    let scale = (speed - decel_rad_s2 * dt) / speed;
+                    for i in 0..6 {
+                        self.qd[i] *= scale;
+                        self.q[i] += self.qd[i] * dt;
+                    }
+                }
+                self.target_q = self.q;
+            }
+        }
+        for ((qd, q), prev) in self
+            .target_qd
+            .iter_mut()
+            .zip(&self.target_q)
+            .zip(&prev_target)
+        {
+            *qd = (q - prev) / dt;
+        }
+        self.time_s = (self.cycle + 1) as f64 * dt;
+        self.cycle += 1;
+        self.update_sensors();
+        let force = Vector3::new(self.raw_wrench[0], self.raw_wrench[1], self.raw_wrench[2]).norm();
+        if force > self.cfg.protective_force_n {
+            self.protective_stop(format!(
+                "TCP force {force:.1} N above the {:.1} N limit",
+                self.cfg.protective_force_n
+            ));
+        }
+        if !self.kin.within_limits(&self.q, 0.0) {
+            self.protective_stop("joint position limit".into());
+        }
+    }
+}
