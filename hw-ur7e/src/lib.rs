@@ -7,9 +7,16 @@
 //! backing off along the probe axis.
 
 pub mod contract;
+pub mod dashboard;
+pub mod driver;
+#[cfg(test)]
+mod driver_tests;
 mod environment;
 pub mod kinematics;
 pub mod rtde;
 pub mod twin;
 
+pub use driver::{Driver, DriverConfig, DriverError, Fault, RobotState};
 pub use environment::{ContactSample, Environment, SpringPlane};
+pub use kinematics::{ProbeTool, Ur7e};
+pub use twin::{Twin, TwinConfig};

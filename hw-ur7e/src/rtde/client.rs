@@ -138,6 +138,13 @@ impl RtdeClient {
         Ok(c)
     }
 
+    /// Change the read timeout (the driver uses the stale-state limit once streaming).
+    pub fn set_read_timeout(&mut self, timeout: Duration) -> Result<(), RtdeError> {
+        self.options.read_timeout = timeout;
+        self.reader.get_ref().set_read_timeout(Some(timeout))?;
+        Ok(())
+    }
+
     /// Protocol version in use.
     pub fn protocol_version(&self) -> u16 {
         self.version

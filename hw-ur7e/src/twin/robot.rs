@@ -479,7 +479,10 @@ impl Robot {
             if p.status != Status::Watchdog {
                 p.status = Status::Watchdog;
                 self.motion = stop;
-                event = Some("program watchdog stop".to_string());
+                event = Some(format!(
+                    "program watchdog stop after {} quiet cycles",
+                    p.quiet_cycles
+                ));
             }
         } else if limit_n > 0.0 && force_n > limit_n && !latched {
             p.status = Status::Reflex;

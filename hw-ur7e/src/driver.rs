@@ -1,0 +1,1099 @@
+//! The 500 Hz driver: one cycle per RTDE state package. Each cycle it parses the state, runs the
+//! fast monitors (robot safety mode, program status, force reflex, stale state, tracking error,
+//! joint limits), interpolates from the last verified pose target toward the newest one, solves
+//! inverse kinematics nearest the last command, and writes joint targets, a fresh heartbeat and
+//! the mode to our control program's input registers.
+//!
+//! The only way to move the arm toward a new pose is [`Driver::command`] with a
+//! `safety_qp::VerifiedCommand`. The driver's own motions are a stop and a short back-off along
+//! the probe axis (after a force reflex, or [`Driver::retract`]). Every fault latches: motion
+//! resumes only after a deliberate [`Driver::rearm`], never on its own.
+
+use std::net::{SocketAddr, ToSocketAddrs};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, SyncSender, TrySendError};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use nalgebra::{Isometry3, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::contract::{self, Mode, Status};
+use crate::dashboard::{DashboardClient, DashboardError, upload_program};
+use crate::kinematics::{Joints, KinematicsError, ProbeTool, Ur7e, interpolate_pose, pose_from_ur};
+use crate::rtde::protocol::{MessageLevel, RtdeError};
+use crate::rtde::{ClientOptions, Recipe, RtdeClient, Value};
+use crate::twin::robot::{runtime_state, safety_mode};
+
+/// Variables the driver reads each cycle, in recipe order.
+pub const OUTPUT_NAMES: [&str; 18] = [
+    "timestamp",
+    "actual_q",
+    "actual_qd",
+    "target_q",
+    "actual_TCP_pose",
+    "actual_TCP_speed",
+    "actual_TCP_force",
+    "robot_mode",
+    "safety_mode",
+    "safety_status",
+    "runtime_state",
+    "robot_status_bits",
+    "safety_status_bits",
+    "speed_scaling",
+    "target_speed_fraction",
+    "output_int_register_24",
+    "output_int_register_25",
+    "output_int_register_26",
+];
+
+/// Registers the driver writes each cycle, in recipe order (see `urscript/CONTRACT.md`).
+pub const INPUT_NAMES: [&str; 9] = [
+    "input_double_register_24",
+    "input_double_register_25",
+    "input_double_register_26",
+    "input_double_register_27",
+    "input_double_register_28",
+    "input_double_register_29",
+    "input_int_register_24",
+    "input_int_register_25",
+    "input_double_register_30",
+];
+
+/// Driver configuration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DriverConfig {
+    /// Robot host name or address.
+    pub host: String,
+    /// RTDE port.
+    pub rtde_port: u16,
+    /// Secondary interface port (program upload).
+    pub secondary_port: u16,
+    /// Dashboard port.
+    pub dashboard_port: u16,
+    /// The probe tool (must match the TCP configured on the robot).
+    pub tool: ProbeTool,
+    /// Driver force reflex on the TCP force magnitude, N.
+    pub reflex_force_n: f64,
+    /// The control program's own reflex threshold, N (written to its register).
+    pub program_reflex_force_n: f64,
+    /// Largest gap between consecutive state packages in robot time, s.
+    pub stale_robot_s: f64,
+    /// Longest socket silence before the state is stale, s (wall clock).
+    pub stale_wall_s: f64,
+    /// Largest difference between commanded and actual joints, rad.
+    pub tracking_error_rad: f64,
+    /// Margin kept from the joint position limits, rad.
+    pub joint_margin_rad: f64,
+    /// Time to reach each new target (one 15 Hz tick), s.
+    pub target_period_s: f64,
+    /// Back-off distance after a force reflex, m.
+    pub back_off_m: f64,
+    /// Back-off and retract speed, m/s.
+    pub back_off_speed_m_s: f64,
+    /// Largest retract distance accepted, m.
+    pub retract_max_m: f64,
+    /// Largest joint speed the driver commands, rad/s.
+    pub max_joint_speed_rad_s: f64,
+    /// Time allowed for connecting, uploading and arming, s.
+    pub startup_timeout_s: f64,
+    /// Lock-step twins only: while tracking, hold the robot clock at each tick boundary
+    /// (every `target_period_s` of robot time) until the next command arrives, so that a run is
+    /// reproducible however slow the supervisor is. Never set this against a real robot.
+    pub tick_sync: bool,
+    /// Longest wall-clock wait for a command at a tick boundary before cycling on, s.
+    pub tick_sync_timeout_s: f64,
+}
+
+impl Default for DriverConfig {
+    fn default() -> Self {
+        Self {
+            host: "127.0.0.1".into(),
+            rtde_port: 30004,
+            secondary_port: 30002,
+            dashboard_port: 29999,
+            tool: ProbeTool::default(),
+            reflex_force_n: 25.0,
+            program_reflex_force_n: 30.0,
+            stale_robot_s: 0.010,
+            stale_wall_s: 0.010,
+            tracking_error_rad: 0.05,
+            joint_margin_rad: 0.02,
+            target_period_s: 1.0 / 15.0,
+            back_off_m: 0.005,
+            back_off_speed_m_s: 0.01,
+            retract_max_m: 0.05,
+            max_joint_speed_rad_s: 1.0,
+            startup_timeout_s: 5.0,
+            tick_sync: false,
+            tick_sync_timeout_s: 1.0,
+        }
+    }
+}
+
+impl DriverConfig {
+    /// A config for a twin's ports.
+    pub fn for_twin(twin: &crate::twin::Twin) -> Self {
+        let a = twin.rtde_addr();
+        Self {
+            host: a.ip().to_string(),
+            rtde_port: a.port(),
+            secondary_port: twin.secondary_addr().port(),
+            dashboard_port: twin.dashboard_addr().port(),
+            tool: twin.config().tool,
+            ..Self::default()
+        }
+    }
+
+    fn addr(&self, port: u16) -> Result<SocketAddr, DriverError> {
+        (self.host.as_str(), port)
+            .to_socket_addrs()
+            .map_err(|e| DriverError::Config(format!("host `{}`: {e}", self.host)))?
+            .next()
+            .ok_or_else(|| DriverError::Config(format!("host `{}` resolves to nothing", self.host)))
+    }
+
+    fn validate(&self) -> Result<(), DriverError> {
+        let checks = [
+            ("reflex_force_n", self.reflex_force_n),
+            ("program_reflex_force_n", self.program_reflex_force_n),
+            ("stale_robot_s", self.stale_robot_s),
+            ("stale_wall_s", self.stale_wall_s),
+            ("tracking_error_rad", self.tracking_error_rad),
+            ("target_period_s", self.target_period_s),
+            ("back_off_speed_m_s", self.back_off_speed_m_s),
+            ("max_joint_speed_rad_s", self.max_joint_speed_rad_s),
+            ("startup_timeout_s", self.startup_timeout_s),
+            ("tick_sync_timeout_s", self.tick_sync_timeout_s),
+        ];
+        for (name, v) in checks {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(DriverError::Config(format!(
+                    "{name} must be positive, got {v}"
+                )));
+            }
+        }
+        if !(self.back_off_m >= 0.0
+            && self.retract_max_m >= self.back_off_m
+            && self.joint_margin_rad >= 0.0)
+        {
+            return Err(DriverError::Config(
+                "back_off_m, retract_max_m or joint_margin_rad out of range".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// A latched fault.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub enum Fault {
+    /// The robot's safety system stopped the arm (protective stop or worse).
+    SafetyStop {
+        /// RTDE safety mode.
+        safety_mode: i32,
+    },
+    /// Our program is not running.
+    ProgramNotRunning,
+    /// Our program stopped the arm (watchdog, reflex, rejected target).
+    ProgramStop(Status),
+    /// The driver's force reflex tripped (the driver backs off along the probe axis).
+    ForceReflex {
+        /// Force magnitude, N.
+        force_n: f64,
+    },
+    /// State packages stopped or skipped.
+    StaleState {
+        /// Gap, s.
+        gap_s: f64,
+    },
+    /// The arm did not follow the command.
+    Tracking {
+        /// Largest joint error, rad.
+        error_rad: f64,
+    },
+    /// A joint came within the margin of its limit.
+    JointLimit {
+        /// Joint index.
+        joint: usize,
+    },
+    /// A target the driver could not follow safely (unreachable, joint jump, limits).
+    InvalidTarget(String),
+    /// The RTDE connection failed.
+    Connection(String),
+}
+
+/// Driver errors.
+#[derive(Debug, thiserror::Error)]
+pub enum DriverError {
+    /// Bad configuration.
+    #[error("driver config: {0}")]
+    Config(String),
+    /// RTDE failure.
+    #[error(transparent)]
+    Rtde(#[from] RtdeError),
+    /// Dashboard failure.
+    #[error(transparent)]
+    Dashboard(#[from] DashboardError),
+    /// Socket failure (program upload).
+    #[error("driver I/O: {0}")]
+    Io(#[from] std::io::Error),
+    /// A fault is latched; motion needs a deliberate re-arm.
+    #[error("driver faulted ({0:?}): re-arm required")]
+    Faulted(Fault),
+    /// The robot or the program is not ready.
+    #[error("robot not ready: {0}")]
+    NotReady(String),
+    /// Timed out.
+    #[error("timed out: {0}")]
+    Timeout(String),
+    /// A command older than one already accepted.
+    #[error("command for tick {tick} is not newer than tick {last}")]
+    StaleCommand {
+        /// The command's tick.
+        tick: u64,
+        /// The newest accepted tick.
+        last: u64,
+    },
+    /// Kinematics failure.
+    #[error(transparent)]
+    Kinematics(#[from] KinematicsError),
+}
+
+/// The robot state of one cycle.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct RobotState {
+    /// Robot time, s.
+    pub timestamp_s: f64,
+    /// Actual joints, rad.
+    pub q: Joints,
+    /// Actual joint speeds, rad/s.
+    pub qd: Joints,
+    /// The controller's joint targets, rad.
+    pub target_q: Joints,
+    /// TCP pose reported by the robot, base frame.
+    pub tcp_pose: Isometry3<f64>,
+    /// TCP speed (m/s, rad/s), base frame.
+    pub tcp_speed: [f64; 6],
+    /// TCP wrench (N, N·m), base frame.
+    pub tcp_force: [f64; 6],
+    /// Robot mode.
+    pub robot_mode: i32,
+    /// Safety mode.
+    pub safety_mode: i32,
+    /// Safety status.
+    pub safety_status: i32,
+    /// Runtime state.
+    pub runtime_state: u32,
+    /// Robot status bits.
+    pub robot_status_bits: u32,
+    /// Safety status bits.
+    pub safety_status_bits: u32,
+    /// Speed scaling.
+    pub speed_scaling: f64,
+    /// Target speed fraction.
+    pub target_speed_fraction: f64,
+    /// Our program's status.
+    pub program_status: Status,
+    /// Heartbeat echoed by the program.
+    pub heartbeat_echo: i32,
+    /// Contract version reported by the program.
+    pub contract_version: i32,
+}
+
+impl RobotState {
+    /// Force magnitude at the TCP, N.
+    pub fn force_n(&self) -> f64 {
+        Vector3::new(self.tcp_force[0], self.tcp_force[1], self.tcp_force[2]).norm()
+    }
+
+    fn parse(values: &[Value]) -> Result<Self, RtdeError> {
+        let bad = |i: usize| {
+            RtdeError::Unexpected(format!(
+                "state field {} has the wrong type",
+                OUTPUT_NAMES[i]
+            ))
+        };
+        let d = |i: usize| match values.get(i) {
+            Some(Value::Double(v)) => Ok(*v),
+            _ => Err(bad(i)),
+        };
+        let v6 = |i: usize| match values.get(i) {
+            Some(Value::Vector6d(v)) => Ok(*v),
+            _ => Err(bad(i)),
+        };
+        let i32_ = |i: usize| match values.get(i) {
+            Some(Value::Int32(v)) => Ok(*v),
+            _ => Err(bad(i)),
+        };
+        let u32_ = |i: usize| match values.get(i) {
+            Some(Value::Uint32(v)) => Ok(*v),
+            _ => Err(bad(i)),
+        };
+        let s = Self {
+            timestamp_s: d(0)?,
+            q: v6(1)?,
+            qd: v6(2)?,
+            target_q: v6(3)?,
+            tcp_pose: pose_from_ur(&v6(4)?),
+            tcp_speed: v6(5)?,
+            tcp_force: v6(6)?,
+            robot_mode: i32_(7)?,
+            safety_mode: i32_(8)?,
+            safety_status: i32_(9)?,
+            runtime_state: u32_(10)?,
+            robot_status_bits: u32_(11)?,
+            safety_status_bits: u32_(12)?,
+            speed_scaling: d(13)?,
+            target_speed_fraction: d(14)?,
+            program_status: Status::from_code(i32_(15)?),
+            heartbeat_echo: i32_(16)?,
+            contract_version: i32_(17)?,
+        };
+        let finite = s.timestamp_s.is_finite()
+            && s.q
+                .iter()
+                .chain(&s.qd)
+                .chain(&s.tcp_force)
+                .all(|v| v.is_finite());
+        if !finite {
+            return Err(RtdeError::Unexpected("non-finite robot state".into()));
+        }
+        Ok(s)
+    }
+}
+
+/// Something the driver did or saw, stamped with robot time.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct DriverEvent {
+    /// Robot time, s (0 before the first state).
+    pub time_s: f64,
+    /// What happened.
+    pub what: String,
+}
+
+/// Straight-line pose interpolation in robot time.
+#[derive(Clone, Copy, Debug)]
+struct Segment {
+    from: Isometry3<f64>,
+    to: Isometry3<f64>,
+    t0_s: f64,
+    duration_s: f64,
+}
+
+impl Segment {
+    fn at(&self, t_s: f64) -> Isometry3<f64> {
+        interpolate_pose(&self.from, &self.to, (t_s - self.t0_s) / self.duration_s)
+    }
+    fn done(&self, t_s: f64) -> bool {
+        t_s >= self.t0_s + self.duration_s
+    }
+}
+
+#[derive(Clone, Copy, Debug)]
+enum Plan {
+    /// Mode HOLD.
+    Hold,
+    /// Servo along a segment toward a verified target.
+    Track(Segment),
+    /// Servo along a back-off segment.
+    Retract(Segment),
+    /// Mode ZERO_FT until the program reports FT_ZEROED.
+    ZeroFt,
+}
+
+struct Core {
+    plan: Plan,
+    fault: Option<Fault>,
+    /// Program armed (READY seen after upload or re-arm).
+    armed: bool,
+    state: Option<RobotState>,
+    last_cmd_q: Option<Joints>,
+    last_tick: Option<u64>,
+    heartbeat: i32,
+    events: Vec<DriverEvent>,
+    subscribers: Vec<SyncSender<RobotState>>,
+    latencies_ns: Vec<u32>,
+    latency_next: usize,
+    cycles: u64,
+    /// Segment start whose tick-sync wait timed out (do not wait on it again).
+    next_tick_s: Option<f64>,
+    #[cfg(test)]
+    stall: Option<Duration>,
+}
+
+const LATENCY_SAMPLES: usize = 1 << 16;
+
+struct Inner {
+    cfg: DriverConfig,
+    kin: Ur7e,
+    core: Mutex<Core>,
+    changed: Condvar,
+    stop: AtomicBool,
+}
+
+impl Inner {
+    fn core(&self) -> MutexGuard<'_, Core> {
+        self.core.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+/// A connected driver. Dropping it stops the cycle thread (the program's watchdog then stops the
+/// arm within 50 ms).
+pub struct Driver {
+    inner: Arc<Inner>,
+    thread: Option<JoinHandle<()>>,
+    secondary: SocketAddr,
+    dashboard: SocketAddr,
+}
+
+impl Core {
+    fn event(&mut self, what: String) {
+        let time_s = self.state.as_ref().map_or(0.0, |s| s.timestamp_s);
+        tracing::info!(time_s, %what, "driver");
+        self.events.push(DriverEvent { time_s, what });
+    }
+
+    fn trip(&mut self, fault: Fault) {
+        if self.fault.is_none() {
+            self.event(format!("fault: {fault:?}"));
+            self.fault = Some(fault);
+        }
+    }
+}
+
+impl Driver {
+    /// Connect to the robot (RTDE v2 with v1 fallback, 500 Hz recipe, input registers), start
+    /// the cycle thread, upload the control program and wait until it reports READY.
+    pub fn connect(cfg: DriverConfig) -> Result<Driver, DriverError> {
+        cfg.validate()?;
+        let rtde = cfg.addr(cfg.rtde_port)?;
+        let secondary = cfg.addr(cfg.secondary_port)?;
+        let dashboard = cfg.addr(cfg.dashboard_port)?;
+        let startup = Duration::from_secs_f64(cfg.startup_timeout_s);
+        let opts = ClientOptions {
+            connect_timeout: startup,
+            read_timeout: startup.min(Duration::from_secs(2)),
+        };
+        let mut client = RtdeClient::connect_negotiated(rtde, opts)?;
+        let version = client.controller_version()?;
+        if version.major < 5 {
+            return Err(DriverError::NotReady(format!(
+                "controller version {version:?} is not an e-Series controller"
+            )));
+        }
+        let outputs = client.setup_outputs(&OUTPUT_NAMES, 500.0)?;
+        let inputs = client.setup_inputs(&INPUT_NAMES)?;
+        client.start()?;
+        client.set_read_timeout(Duration::from_secs_f64(cfg.stale_wall_s))?;
+        let kin = Ur7e::with_probe(&cfg.tool);
+        let inner = Arc::new(Inner {
+            kin,
+            core: Mutex::new(Core {
+                plan: Plan::Hold,
+                fault: None,
+                armed: false,
+                state: None,
+                last_cmd_q: None,
+                last_tick: None,
+                heartbeat: 0,
+                events: Vec::new(),
+                subscribers: Vec::new(),
+                latencies_ns: Vec::with_capacity(LATENCY_SAMPLES),
+                latency_next: 0,
+                cycles: 0,
+                next_tick_s: None,
+                #[cfg(test)]
+                stall: None,
+            }),
+            changed: Condvar::new(),
+            stop: AtomicBool::new(false),
+            cfg,
+        });
+        let i = inner.clone();
+        let thread = std::thread::Builder::new()
+            .name("ur7e-driver".into())
+            .spawn(move || cycle_loop(&i, client, &outputs, &inputs))?;
+        let driver = Driver {
+            inner,
+            thread: Some(thread),
+            secondary,
+            dashboard,
+        };
+        driver.wait_for(startup, "first state package", |c| c.state.is_some())?;
+        driver.upload_and_arm(startup)?;
+        Ok(driver)
+    }
+
+    fn wait_for(
+        &self,
+        timeout: Duration,
+        what: &str,
+        f: impl Fn(&Core) -> bool,
+    ) -> Result<(), DriverError> {
+        let deadline = Instant::now() + timeout;
+        let mut core = self.inner.core();
+        loop {
+            if f(&core) {
+                return Ok(());
+            }
+            if let Some(Fault::Connection(why)) = &core.fault {
+                return Err(DriverError::NotReady(format!(
+                    "waiting for {what}: connection failed: {why}"
+                )));
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                let last = core
+                    .events
+                    .last()
+                    .map(|e| e.what.clone())
+                    .unwrap_or_default();
+                return Err(DriverError::Timeout(format!(
+                    "waiting for {what} (last event: {last})"
+                )));
+            }
+            core = self
+                .inner
+                .changed
+                .wait_timeout(core, deadline - now)
+                .unwrap_or_else(|p| p.into_inner())
+                .0;
+        }
+    }
+
+    fn upload_and_arm(&self, timeout: Duration) -> Result<(), DriverError> {
+        {
+            let mut core = self.inner.core();
+            core.armed = false;
+            core.plan = Plan::Hold;
+            core.event("uploading control program".into());
+        }
+        upload_program(self.secondary, contract::PROGRAM, timeout)?;
+        self.wait_for(timeout, "control program READY", |c| {
+            c.state.as_ref().is_some_and(|s| {
+                s.program_status == Status::Ready
+                    && s.runtime_state == runtime_state::PLAYING
+                    && s.contract_version == contract::CONTRACT_VERSION
+            })
+        })?;
+        let mut core = self.inner.core();
+        core.armed = true;
+        core.last_cmd_q = core.state.as_ref().map(|s| s.q);
+        core.event("control program armed".into());
+        Ok(())
+    }
+
+    /// The kinematic model in use.
+    pub fn kinematics(&self) -> &Ur7e {
+        &self.inner.kin
+    }
+
+    /// The newest robot state.
+    pub fn state(&self) -> Option<RobotState> {
+        self.inner.core().state.clone()
+    }
+
+    /// A stream of every cycle's state. A subscriber that falls 1024 states behind loses the
+    /// newest ones until it catches up (the control loop never waits for it).
+    pub fn subscribe(&self) -> Receiver<RobotState> {
+        let (tx, rx) = std::sync::mpsc::sync_channel(1024);
+        self.inner.core().subscribers.push(tx);
+        rx
+    }
+
+    /// The latched fault, if any.
+    pub fn fault(&self) -> Option<Fault> {
+        self.inner.core().fault.clone()
+    }
+
+    /// Events so far.
+    pub fn events(&self) -> Vec<DriverEvent> {
+        self.inner.core().events.clone()
+    }
+
+    /// Cycles run.
+    pub fn cycles(&self) -> u64 {
+        self.inner.core().cycles
+    }
+
+    /// Latencies from state received to command sent of the last cycles (up to 65536).
+    pub fn cycle_latencies(&self) -> Vec<Duration> {
+        self.inner
+            .core()
+            .latencies_ns
+            .iter()
+            .map(|ns| Duration::from_nanos(u64::from(*ns)))
+            .collect()
+    }
+
+    /// Move toward a verified target: the arm reaches `target` one target period after this
+    /// call (robot time), along a straight line from where it is commanded now.
+    // Public through `command(VerifiedCommand)` once safety-qp is merged; tests call it directly.
+    #[cfg_attr(not(test), allow(dead_code))]
+    pub(crate) fn command_pose(
+        &self,
+        tick: u64,
+        target: Isometry3<f64>,
+    ) -> Result<(), DriverError> {
+        let mut core = self.inner.core();
+        if let Some(f) = &core.fault {
+            return Err(DriverError::Faulted(f.clone()));
+        }
+        if !core.armed {
+            return Err(DriverError::NotReady("control program not armed".into()));
+        }
+        if let Some(last) = core.last_tick
+            && tick <= last
+        {
+            return Err(DriverError::StaleCommand { tick, last });
+        }
+        let (Some(state), Some(q)) = (core.state.clone(), core.last_cmd_q) else {
+            return Err(DriverError::NotReady("no robot state yet".into()));
+        };
+        // Reachability is checked now, so that a bad target is refused rather than faulting.
+        self.inner.kin.ik(&target, &q)?;
+        let from = match core.plan {
+            Plan::Track(seg) => seg.at(state.timestamp_s),
+            _ => self.inner.kin.fk(&q),
+        };
+        core.plan = Plan::Track(Segment {
+            from,
+            to: target,
+            t0_s: state.timestamp_s,
+            duration_s: self.inner.cfg.target_period_s,
+        });
+        core.last_tick = Some(tick);
+        drop(core);
+        self.inner.changed.notify_all();
+        Ok(())
+    }
+
+    /// Stop: hold where the arm is (the program decelerates it).
+    pub fn stop(&self) {
+        let mut core = self.inner.core();
+        core.plan = Plan::Hold;
+        core.event("stop requested".into());
+    }
+
+    /// Back off `distance_m` along the probe axis (away from the patient) at the configured
+    /// back-off speed. Allowed after a force reflex; refused after any other fault.
+    pub fn retract(&self, distance_m: f64) -> Result<(), DriverError> {
+        let cfg = &self.inner.cfg;
+        if !(distance_m.is_finite() && distance_m > 0.0 && distance_m <= cfg.retract_max_m) {
+            return Err(DriverError::Config(format!(
+                "retract distance {distance_m} m outside (0, {}] m",
+                cfg.retract_max_m
+            )));
+        }
+        let mut core = self.inner.core();
+        match &core.fault {
+            None | Some(Fault::ForceReflex { .. }) => {}
+            Some(f) => return Err(DriverError::Faulted(f.clone())),
+        }
+        if !core.armed {
+            return Err(DriverError::NotReady("control program not armed".into()));
+        }
+        let seg = retract_segment(&self.inner, &core, distance_m)
+            .ok_or_else(|| DriverError::NotReady("no robot state yet".into()))?;
+        core.plan = Plan::Retract(seg);
+        core.event(format!("retract {distance_m} m"));
+        Ok(())
+    }
+
+    /// Zero the force/torque sensor (the arm must be holding still).
+    pub fn zero_ft(&self, timeout: Duration) -> Result<(), DriverError> {
+        {
+            let mut core = self.inner.core();
+            if let Some(f) = &core.fault {
+                return Err(DriverError::Faulted(f.clone()));
+            }
+            if !matches!(core.plan, Plan::Hold) {
+                return Err(DriverError::NotReady(
+                    "zeroing the F/T sensor needs the arm holding".into(),
+                ));
+            }
+            core.plan = Plan::ZeroFt;
+        }
+        let r = self.wait_for(timeout, "F/T zeroed", |c| {
+            c.state
+                .as_ref()
+                .is_some_and(|s| s.program_status == Status::FtZeroed)
+        });
+        self.inner.core().plan = Plan::Hold;
+        r?;
+        self.wait_for(timeout, "READY after zeroing", |c| {
+            c.state
+                .as_ref()
+                .is_some_and(|s| s.program_status == Status::Ready)
+        })
+    }
+
+    /// Deliberate re-arm after a fault: unlock a protective stop through the dashboard (the
+    /// robot refuses within 5 s of the stop), re-upload the program if it is not running, and
+    /// wait for READY. Motion then needs a new command.
+    pub fn rearm(&self, timeout: Duration) -> Result<(), DriverError> {
+        let (fault, state) = {
+            let mut core = self.inner.core();
+            core.plan = Plan::Hold;
+            (core.fault.clone(), core.state.clone())
+        };
+        let Some(fault) = fault else { return Ok(()) };
+        if let Fault::Connection(why) = &fault {
+            return Err(DriverError::NotReady(format!(
+                "connection lost ({why}): reconnect the driver"
+            )));
+        }
+        self.inner
+            .core()
+            .event(format!("re-arm requested after {fault:?}"));
+        let state = state.ok_or_else(|| DriverError::NotReady("no robot state".into()))?;
+        if state.safety_mode == safety_mode::PROTECTIVE_STOP {
+            let mut dash = DashboardClient::connect(self.dashboard, timeout)?;
+            dash.unlock_protective_stop()?;
+            self.wait_for(timeout, "normal safety mode", |c| {
+                c.state
+                    .as_ref()
+                    .is_some_and(|s| s.safety_mode == safety_mode::NORMAL)
+            })?;
+        } else if state.safety_mode != safety_mode::NORMAL {
+            return Err(DriverError::NotReady(format!(
+                "safety mode {} needs the operator at the robot",
+                state.safety_mode
+            )));
+        }
+        let running = self.state().is_some_and(|s| {
+            s.runtime_state == runtime_state::PLAYING && s.program_status != Status::NotRunning
+        });
+        if running {
+            self.wait_for(timeout, "program READY", |c| {
+                c.state
+                    .as_ref()
+                    .is_some_and(|s| s.program_status == Status::Ready)
+            })?;
+        }
+        {
+            let mut core = self.inner.core();
+            if !running {
+                // Disarm before clearing, so the monitors do not see a stopped program as armed.
+                core.armed = false;
+            }
+            core.fault = None;
+            core.last_tick = None;
+            core.last_cmd_q = core.state.as_ref().map(|s| s.q);
+        }
+        if running {
+            let mut core = self.inner.core();
+            core.armed = true;
+            core.event("re-armed".into());
+            Ok(())
+        } else {
+            self.upload_and_arm(timeout)
+        }
+    }
+
+    /// Stop the cycle thread and close the connection.
+    pub fn close(mut self) {
+        self.halt();
+    }
+
+    fn halt(&mut self) {
+        self.inner.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+
+    #[cfg(test)]
+    pub(crate) fn inject_stall(&self, d: Duration) {
+        self.inner.core().stall = Some(d);
+    }
+}
+
+impl Drop for Driver {
+    fn drop(&mut self) {
+        self.halt();
+    }
+}
+
+fn retract_segment(inner: &Inner, core: &Core, distance_m: f64) -> Option<Segment> {
+    let state = core.state.as_ref()?;
+    let q = core.last_cmd_q.unwrap_or(state.q);
+    let from = match core.plan {
+        Plan::Track(seg) | Plan::Retract(seg) => seg.at(state.timestamp_s),
+        _ => inner.kin.fk(&q),
+    };
+    // The TCP z axis points along the beam into the patient: back off along -z.
+    let to = from * Isometry3::translation(0.0, 0.0, -distance_m);
+    Some(Segment {
+        from,
+        to,
+        t0_s: state.timestamp_s,
+        duration_s: distance_m / inner.cfg.back_off_speed_m_s,
+    })
+}
+
+/// Run the fast monitors on a new state; trip a fault where one fails.
+fn monitors(inner: &Inner, core: &mut Core, s: &RobotState, prev_t: Option<f64>) {
+    let cfg = &inner.cfg;
+    if let Some(p) = prev_t {
+        let gap = s.timestamp_s - p;
+        if !(gap > 0.0 && gap <= cfg.stale_robot_s) {
+            core.trip(Fault::StaleState { gap_s: gap });
+        }
+    }
+    if s.safety_mode != safety_mode::NORMAL {
+        core.trip(Fault::SafetyStop {
+            safety_mode: s.safety_mode,
+        });
+    }
+    if core.armed {
+        if s.runtime_state != runtime_state::PLAYING || s.program_status == Status::NotRunning {
+            core.trip(Fault::ProgramNotRunning);
+        } else if s.program_status.is_latched_stop() {
+            core.trip(Fault::ProgramStop(s.program_status));
+        }
+    }
+    let force_n = s.force_n();
+    if force_n > cfg.reflex_force_n && !matches!(core.fault, Some(Fault::ForceReflex { .. })) {
+        let was_clear = core.fault.is_none();
+        core.trip(Fault::ForceReflex { force_n });
+        if was_clear
+            && core.armed
+            && cfg.back_off_m > 0.0
+            && let Some(seg) = retract_segment(inner, core, cfg.back_off_m)
+        {
+            core.plan = Plan::Retract(seg);
+        }
+    }
+    if matches!(core.plan, Plan::Track(_) | Plan::Retract(_))
+        && let Some(cmd) = core.last_cmd_q
+    {
+        let error_rad = cmd
+            .iter()
+            .zip(&s.q)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        if error_rad > cfg.tracking_error_rad {
+            core.trip(Fault::Tracking { error_rad });
+        }
+    }
+    if !inner.kin.within_limits(&s.q, cfg.joint_margin_rad) {
+        let joint = (0..6)
+            .find(|&i| {
+                let l = inner.kin.limits()[i];
+                s.q[i] < l.lower_rad + cfg.joint_margin_rad
+                    || s.q[i] > l.upper_rad - cfg.joint_margin_rad
+            })
+            .unwrap_or(0);
+        core.trip(Fault::JointLimit { joint });
+    }
+}
+
+/// Decide this cycle's mode and joint targets.
+fn plan_cycle(inner: &Inner, core: &mut Core, s: &RobotState, dt: f64) -> (Mode, Joints) {
+    let cfg = &inner.cfg;
+    // Any fault but a force reflex with its back-off in progress means hold.
+    let backing_off = matches!(core.fault, Some(Fault::ForceReflex { .. }))
+        && matches!(core.plan, Plan::Retract(_));
+    let may_move = (core.fault.is_none() || backing_off) && core.armed;
+    if !may_move && (!matches!(core.plan, Plan::ZeroFt) || core.fault.is_some()) {
+        core.plan = Plan::Hold;
+    }
+    let seg = match core.plan {
+        Plan::Hold => {
+            core.last_cmd_q = Some(s.q);
+            return (Mode::Hold, s.q);
+        }
+        Plan::ZeroFt => {
+            core.last_cmd_q = Some(s.q);
+            return (Mode::ZeroFt, s.q);
+        }
+        Plan::Track(seg) | Plan::Retract(seg) => seg,
+    };
+    let last = core.last_cmd_q.unwrap_or(s.q);
+    let pose = seg.at(s.timestamp_s);
+    match inner.kin.ik(&pose, &last) {
+        Ok(q) => {
+            let step = q
+                .iter()
+                .zip(&last)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
+            let max_step = (cfg.max_joint_speed_rad_s * dt).min(contract::MAX_STEP_RAD);
+            if step > max_step {
+                core.trip(Fault::InvalidTarget(format!(
+                    "joint step {step:.4} rad in one cycle"
+                )));
+                core.plan = Plan::Hold;
+                core.last_cmd_q = Some(s.q);
+                return (Mode::Hold, s.q);
+            }
+            if !inner.kin.within_limits(&q, cfg.joint_margin_rad) {
+                core.trip(Fault::InvalidTarget(
+                    "target within the joint limit margin".into(),
+                ));
+                core.plan = Plan::Hold;
+                core.last_cmd_q = Some(s.q);
+                return (Mode::Hold, s.q);
+            }
+            if matches!(core.plan, Plan::Retract(_)) && seg.done(s.timestamp_s) {
+                // Back-off complete: hold there.
+                core.plan = Plan::Hold;
+            }
+            core.last_cmd_q = Some(q);
+            (Mode::Servo, q)
+        }
+        Err(e) => {
+            core.trip(Fault::InvalidTarget(e.to_string()));
+            core.plan = Plan::Hold;
+            core.last_cmd_q = Some(s.q);
+            (Mode::Hold, s.q)
+        }
+    }
+}
+
+/// With `tick_sync`: at a tick boundary while tracking (one target period after the current
+/// segment began), wait for the next command. A command that arrives before the check already
+/// started a new segment at this state, so the check passes at once.
+fn tick_boundary<'a>(
+    inner: &'a Inner,
+    mut core: MutexGuard<'a, Core>,
+    s: &RobotState,
+) -> MutexGuard<'a, Core> {
+    let period = inner.cfg.target_period_s;
+    let deadline = Instant::now() + Duration::from_secs_f64(inner.cfg.tick_sync_timeout_s);
+    loop {
+        let due_t0 = match core.plan {
+            Plan::Track(seg)
+                if core.armed
+                    && core.fault.is_none()
+                    && s.timestamp_s + 1e-9 >= seg.t0_s + period =>
+            {
+                Some(seg.t0_s)
+            }
+            _ => None,
+        };
+        let Some(t0) = due_t0 else { return core };
+        if core.next_tick_s == Some(t0) || inner.stop.load(Ordering::Relaxed) {
+            // Already gave up waiting on this segment.
+            return core;
+        }
+        let now = Instant::now();
+        if now >= deadline {
+            core.event("tick sync: no command within the timeout".into());
+            core.next_tick_s = Some(t0);
+            return core;
+        }
+        inner.changed.notify_all();
+        core = inner
+            .changed
+            .wait_timeout(core, deadline - now)
+            .unwrap_or_else(|p| p.into_inner())
+            .0;
+    }
+}
+
+fn cycle_loop(inner: &Inner, mut client: RtdeClient, outputs: &Recipe, inputs: &Recipe) {
+    let mut prev_t: Option<f64> = None;
+    let mut values = Vec::with_capacity(INPUT_NAMES.len());
+    while !inner.stop.load(Ordering::Relaxed) {
+        #[cfg(test)]
+        {
+            let stall = inner.core().stall.take();
+            if let Some(d) = stall {
+                std::thread::sleep(d);
+            }
+        }
+        let received = client.receive_data();
+        let t_recv = Instant::now();
+        let texts = client.take_texts();
+        let (recipe_id, raw) = match received {
+            Ok(r) => r,
+            Err(RtdeError::Timeout(d)) => {
+                let mut core = inner.core();
+                core.trip(Fault::StaleState {
+                    gap_s: d.as_secs_f64(),
+                });
+                inner.changed.notify_all();
+                continue;
+            }
+            Err(e) => {
+                let mut core = inner.core();
+                core.trip(Fault::Connection(e.to_string()));
+                inner.changed.notify_all();
+                return;
+            }
+        };
+        let parsed = if recipe_id == outputs.id {
+            RobotState::parse(&raw)
+        } else {
+            continue;
+        };
+        let state = match parsed {
+            Ok(s) => s,
+            Err(e) => {
+                let mut core = inner.core();
+                core.trip(Fault::Connection(e.to_string()));
+                inner.changed.notify_all();
+                return;
+            }
+        };
+        let (mode, q, heartbeat) = {
+            let mut core = inner.core();
+            for t in texts {
+                let level = if matches!(t.level, MessageLevel::Error | MessageLevel::Exception) {
+                    "error"
+                } else {
+                    "info"
+                };
+                core.event(format!("robot {level}: {}", t.message));
+            }
+            core.state = Some(state.clone());
+            monitors(inner, &mut core, &state, prev_t);
+            core.subscribers.retain(|tx| {
+                !matches!(
+                    tx.try_send(state.clone()),
+                    Err(TrySendError::Disconnected(_))
+                )
+            });
+            if inner.cfg.tick_sync {
+                core = tick_boundary(inner, core, &state);
+            }
+            let dt = prev_t
+                .map(|p| state.timestamp_s - p)
+                .filter(|g| *g > 0.0)
+                .unwrap_or(0.002);
+            let (mode, q) = plan_cycle(inner, &mut core, &state, dt);
+            core.heartbeat = core.heartbeat.wrapping_add(1);
+            (mode, q, core.heartbeat)
+        };
+        prev_t = Some(state.timestamp_s);
+        values.clear();
+        values.extend(q.iter().map(|v| Value::Double(*v)));
+        values.push(Value::Int32(heartbeat));
+        values.push(Value::Int32(mode.code()));
+        values.push(Value::Double(inner.cfg.program_reflex_force_n));
+        let sent = client.send_inputs(inputs, &values);
+        let latency_ns = u32::try_from(t_recv.elapsed().as_nanos()).unwrap_or(u32::MAX);
+        let mut core = inner.core();
+        if let Err(e) = sent {
+            core.trip(Fault::Connection(e.to_string()));
+            inner.changed.notify_all();
+            return;
+        }
+        core.cycles += 1;
+        if core.latencies_ns.len() < LATENCY_SAMPLES {
+            core.latencies_ns.push(latency_ns);
+        } else {
+            let i = core.latency_next;
+            core.latencies_ns[i] = latency_ns;
+        }
+        core.latency_next = (core.latency_next + 1) % LATENCY_SAMPLES;
+        drop(core);
+        inner.changed.notify_all();
+    }
+    client.shutdown();
+}

@@ -1,0 +1,477 @@
+//! Driver against the twin over loopback, and against misbehaving servers.
+
+use std::io::Write;
+use std::net::TcpListener;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use nalgebra::{Isometry3, Translation3, Vector3};
+
+use crate::contract::Status;
+use crate::driver::{Driver, DriverConfig, DriverError, Fault, OUTPUT_NAMES};
+use crate::environment::{ContactSample, Environment, SpringPlane};
+use crate::rtde::protocol::{
+    ClientMessage, FieldType, PacketReader, ServerMessage, SetupEntry, frame,
+};
+use crate::twin::robot::Robot;
+use crate::twin::{Clock, FreeSpace, Twin, TwinConfig};
+
+fn config(twin: &Twin) -> DriverConfig {
+    // Generous wall-clock staleness: the test machine is shared and loaded.
+    DriverConfig {
+        stale_wall_s: 0.5,
+        ..DriverConfig::for_twin(twin)
+    }
+}
+
+fn wait_robot(
+    driver: &Driver,
+    what: &str,
+    f: impl Fn(&crate::driver::RobotState) -> bool,
+) -> crate::driver::RobotState {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while Instant::now() < deadline {
+        if let Some(s) = driver.state()
+            && f(&s)
+        {
+            return s;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    panic!(
+        "timed out waiting for {what}; fault {:?}; events {:?}",
+        driver.fault(),
+        driver.events()
+    );
+}
+
+/// Follow a pose path with 15 Hz commands on robot time until `until_s`, or until `stop` says so.
+fn follow(
+    driver: &Driver,
+    start_tick: u64,
+    until_s: f64,
+    path: impl Fn(f64) -> Isometry3<f64>,
+    mut stop: impl FnMut(&crate::driver::RobotState) -> bool,
+) -> (u64, Vec<(f64, Isometry3<f64>)>) {
+    let period = 1.0 / 15.0;
+    let mut tick = start_tick;
+    let rx = driver.subscribe();
+    let mut next_s = driver.state().unwrap().timestamp_s;
+    let mut sent = Vec::new();
+    while let Ok(s) = rx.recv_timeout(Duration::from_secs(5)) {
+        if s.timestamp_s >= until_s || stop(&s) {
+            break;
+        }
+        if s.timestamp_s + 1e-9 >= next_s {
+            let target = path(s.timestamp_s + period);
+            tick += 1;
+            if driver.command_pose(tick, target).is_err() {
+                break;
+            }
+            sent.push((s.timestamp_s + period, target));
+            next_s = s.timestamp_s + period;
+        }
+    }
+    (tick, sent)
+}
+
+#[test]
+fn tracks_10_s_of_targets_in_lock_step() {
+    let twin = Twin::start(TwinConfig::ephemeral(Clock::LockStep), Box::new(FreeSpace)).unwrap();
+    let driver = Driver::connect(DriverConfig {
+        tick_sync: true,
+        ..config(&twin)
+    })
+    .unwrap();
+    let start = driver.state().unwrap();
+    let t0 = start.timestamp_s;
+    let home = driver.kinematics().fk(&start.q);
+    // A 4 cm circle in the horizontal plane at about 25 mm/s, with a slow roll of the probe.
+    let path = |t: f64| {
+        let a = 0.6 * (t - t0);
+        let offset = Vector3::new(0.04 * (a.cos() - 1.0), 0.04 * a.sin(), 0.0);
+        let roll =
+            nalgebra::UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.2 * (t - t0).sin());
+        Isometry3::from_parts(
+            Translation3::from(home.translation.vector + offset),
+            roll * home.rotation,
+        )
+    };
+    let before = driver.cycles();
+    let (_, sent) = follow(&driver, 0, t0 + 10.0, path, |_| false);
+    assert!(
+        driver.fault().is_none(),
+        "{:?} {:?}",
+        driver.fault(),
+        driver.events()
+    );
+    assert!(sent.len() >= 140, "15 Hz for 10 s: {}", sent.len());
+    assert!(
+        driver.cycles() - before >= 4990,
+        "500 Hz cycles: {}",
+        driver.cycles() - before
+    );
+    // The arm ends where the path does.
+    let end = wait_robot(&driver, "settle", |s| s.qd.iter().all(|v| v.abs() < 1e-4));
+    let last = sent.last().unwrap().1;
+    let err_m = (twin.snapshot().tcp_pose.translation.vector - last.translation.vector).norm();
+    assert!(err_m < 1e-3, "final tracking error {err_m} m");
+    // The robot-reported TCP matches the driver's kinematics.
+    let fk = driver.kinematics().fk(&end.q);
+    assert!((fk.translation.vector - end.tcp_pose.translation.vector).norm() < 1e-9);
+    let lat = driver.cycle_latencies();
+    assert!(!lat.is_empty());
+    driver.close();
+}
+
+#[test]
+fn watchdog_stops_the_arm_when_the_driver_stalls() {
+    let twin = Twin::start(TwinConfig::ephemeral(Clock::RealTime), Box::new(FreeSpace)).unwrap();
+    let driver = Driver::connect(config(&twin)).unwrap();
+    let s = driver.state().unwrap();
+    let home = driver.kinematics().fk(&s.q);
+    let t0 = s.timestamp_s;
+    // Move slowly in y for half a second, then stall the driver for 300 ms.
+    let path = |t: f64| home * Isometry3::translation(0.0, 0.02 * (t - t0), 0.0);
+    let (tick, _) = follow(&driver, 0, t0 + 0.5, path, |_| false);
+    assert!(driver.fault().is_none(), "{:?}", driver.fault());
+    driver.inject_stall(Duration::from_millis(300));
+    let s = wait_robot(&driver, "watchdog fault", |s| {
+        s.program_status == Status::Watchdog
+    });
+    assert_eq!(driver.fault(), Some(Fault::ProgramStop(Status::Watchdog)));
+    let events = twin.events();
+    let e = events
+        .iter()
+        .find(|e| e.what.contains("watchdog"))
+        .expect("twin saw the watchdog");
+    assert!(e.what.contains("after 25 quiet cycles"), "{}", e.what);
+    // 25 cycles of 2 ms: the stop comes no later than 50 ms of robot time after the last beat.
+    assert!(s.timestamp_s >= e.time_s);
+    let snap = twin.snapshot();
+    assert!(
+        snap.qd.iter().all(|v| *v == 0.0),
+        "arm at rest: {:?}",
+        snap.qd
+    );
+    // No motion until a deliberate re-arm.
+    assert!(matches!(
+        driver.command_pose(tick + 1, home),
+        Err(DriverError::Faulted(_))
+    ));
+    driver.rearm(Duration::from_secs(5)).unwrap();
+    assert!(driver.fault().is_none());
+    assert!(
+        driver
+            .command_pose(1, driver.kinematics().fk(&driver.state().unwrap().q))
+            .is_ok()
+    );
+}
+
+#[test]
+fn force_reflex_trips_backs_off_and_latches() {
+    let cfg = TwinConfig::ephemeral(Clock::LockStep);
+    let kin = crate::kinematics::Ur7e::with_probe(&cfg.tool);
+    let home = kin.fk(&cfg.initial_q_rad);
+    let surface_z_m = home.translation.z - 0.005;
+    let plane = SpringPlane {
+        surface_z_m,
+        stiffness_n_m: 2000.0,
+        damping_n_s_m: 0.0,
+    };
+    let twin = Twin::start(cfg, Box::new(plane)).unwrap();
+    let driver = Driver::connect(config(&twin)).unwrap();
+    let t0 = driver.state().unwrap().timestamp_s;
+    // Press down at 15 mm/s, toward 4 cm below the surface (80 N) if nothing stopped it.
+    let path = |t: f64| Isometry3::translation(0.0, 0.0, -(0.015 * (t - t0)).min(0.045)) * home;
+    let (tick, _) = follow(&driver, 0, t0 + 4.0, path, |s| s.force_n() > 25.0);
+    let tripped = wait_robot(&driver, "reflex", |_| {
+        matches!(driver.fault(), Some(Fault::ForceReflex { .. }))
+    });
+    assert!(
+        tripped.force_n() <= 26.0,
+        "reflex at {} N",
+        tripped.force_n()
+    );
+    // It backs off 5 mm (10 N at 2 N/mm) and holds there.
+    let settled = wait_robot(&driver, "back-off", |s| {
+        s.force_n() < 16.0 && s.qd.iter().all(|v| v.abs() < 1e-5)
+    });
+    assert!(
+        settled.force_n() > 13.0,
+        "backed off to {} N",
+        settled.force_n()
+    );
+    assert!(matches!(
+        driver.command_pose(tick + 1, home),
+        Err(DriverError::Faulted(Fault::ForceReflex { .. }))
+    ));
+    // The program's own reflex never had to act.
+    assert!(!twin.events().iter().any(|e| e.what.contains("reflex")));
+    driver.rearm(Duration::from_secs(5)).unwrap();
+    assert!(driver.fault().is_none());
+}
+
+#[test]
+fn program_reflex_is_independent_of_the_driver() {
+    let cfg = TwinConfig::ephemeral(Clock::LockStep);
+    let kin = crate::kinematics::Ur7e::with_probe(&cfg.tool);
+    let home = kin.fk(&cfg.initial_q_rad);
+    let plane = SpringPlane {
+        surface_z_m: home.translation.z - 0.005,
+        stiffness_n_m: 2000.0,
+        damping_n_s_m: 0.0,
+    };
+    let twin = Twin::start(cfg, Box::new(plane)).unwrap();
+    let driver = Driver::connect(DriverConfig {
+        reflex_force_n: 1000.0,
+        ..config(&twin)
+    })
+    .unwrap();
+    let t0 = driver.state().unwrap().timestamp_s;
+    let path = |t: f64| Isometry3::translation(0.0, 0.0, -(0.015 * (t - t0)).min(0.045)) * home;
+    follow(&driver, 0, t0 + 4.0, path, |s| {
+        s.program_status == Status::Reflex
+    });
+    wait_robot(&driver, "program reflex", |s| {
+        s.program_status == Status::Reflex
+    });
+    assert_eq!(driver.fault(), Some(Fault::ProgramStop(Status::Reflex)));
+    let snap = twin.snapshot();
+    assert!(
+        snap.raw_wrench[2] < 33.0,
+        "stopped at {} N",
+        snap.raw_wrench[2]
+    );
+}
+
+/// A plane whose height the test can move (the patient moves away).
+#[derive(Clone)]
+struct MovablePlane(Arc<Mutex<SpringPlane>>);
+
+impl Environment for MovablePlane {
+    fn contact(&mut self, pose: &Isometry3<f64>, v: &Vector3<f64>, t: f64) -> ContactSample {
+        let mut p = *self.0.lock().unwrap();
+        p.contact(pose, v, t)
+    }
+}
+
+#[test]
+fn protective_stop_needs_a_deliberate_rearm() {
+    let cfg = TwinConfig {
+        protective_force_n: 40.0,
+        ..TwinConfig::ephemeral(Clock::LockStep)
+    };
+    let kin = crate::kinematics::Ur7e::with_probe(&cfg.tool);
+    let home = kin.fk(&cfg.initial_q_rad);
+    let plane = Arc::new(Mutex::new(SpringPlane {
+        surface_z_m: home.translation.z - 0.005,
+        stiffness_n_m: 2000.0,
+        damping_n_s_m: 0.0,
+    }));
+    let twin = Twin::start(cfg, Box::new(MovablePlane(plane.clone()))).unwrap();
+    let driver = Driver::connect(DriverConfig {
+        reflex_force_n: 1000.0,
+        program_reflex_force_n: 1000.0,
+        ..config(&twin)
+    })
+    .unwrap();
+    let t0 = driver.state().unwrap().timestamp_s;
+    let path = |t: f64| Isometry3::translation(0.0, 0.0, -(0.015 * (t - t0)).min(0.045)) * home;
+    let (tick, _) = follow(&driver, 0, t0 + 5.0, path, |s| s.safety_mode != 1);
+    let stopped = wait_robot(&driver, "protective stop", |s| s.safety_mode == 3);
+    assert!(matches!(
+        driver.fault(),
+        Some(Fault::SafetyStop { safety_mode: 3 })
+    ));
+    assert!(matches!(
+        driver.command_pose(tick + 1, home),
+        Err(DriverError::Faulted(_))
+    ));
+    // Robot time goes on (the driver keeps cycling); nothing resumes by itself.
+    let later = wait_robot(&driver, "6 s later", |s| {
+        s.timestamp_s > stopped.timestamp_s + 6.0
+    });
+    assert_eq!(later.safety_mode, 3);
+    assert!(matches!(driver.fault(), Some(Fault::SafetyStop { .. })));
+    assert!(!twin.snapshot().program_running);
+    // The patient is moved clear, then the operator re-arms: unlock, upload, READY.
+    plane.lock().unwrap().surface_z_m -= 0.1;
+    driver.rearm(Duration::from_secs(5)).unwrap();
+    assert!(driver.fault().is_none());
+    assert!(twin.snapshot().program_running);
+    let q = driver.state().unwrap().q;
+    assert!(driver.command_pose(1, driver.kinematics().fk(&q)).is_ok());
+}
+
+#[test]
+fn protective_stop_cannot_be_unlocked_within_5_s() {
+    let cfg = TwinConfig {
+        protective_force_n: 40.0,
+        ..TwinConfig::ephemeral(Clock::LockStep)
+    };
+    let kin = crate::kinematics::Ur7e::with_probe(&cfg.tool);
+    let home = kin.fk(&cfg.initial_q_rad);
+    let plane = SpringPlane {
+        surface_z_m: home.translation.z + 0.05,
+        stiffness_n_m: 2000.0,
+        damping_n_s_m: 0.0,
+    };
+    let mut robot = Robot::new(cfg, Box::new(plane));
+    robot.step();
+    assert_eq!(robot.safety_mode, 3, "100 N at the start: protective stop");
+    assert!(robot.unlock_protective_stop().is_err());
+    for _ in 0..2600 {
+        robot.step();
+    }
+    assert!(robot.unlock_protective_stop().is_ok());
+}
+
+#[test]
+fn zero_ft_removes_the_sensor_bias() {
+    let cfg = TwinConfig {
+        ft_bias: [1.0, -2.0, 3.0, 0.0, 0.0, 0.0],
+        ..TwinConfig::ephemeral(Clock::LockStep)
+    };
+    let twin = Twin::start(cfg, Box::new(FreeSpace)).unwrap();
+    let driver = Driver::connect(config(&twin)).unwrap();
+    let before = driver.state().unwrap();
+    assert!((before.tcp_force[2] - 3.0).abs() < 1e-12);
+    driver.zero_ft(Duration::from_secs(5)).unwrap();
+    let after = wait_robot(&driver, "zeroed", |s| s.force_n() < 1e-12);
+    assert_eq!(after.program_status, Status::Ready);
+}
+
+/// A fake robot: runs `script` on each accepted connection.
+fn fake_server(script: impl Fn(std::net::TcpStream) + Send + 'static) -> std::net::SocketAddr {
+    let l = TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = l.local_addr().unwrap();
+    std::thread::spawn(move || {
+        if let Ok((s, _)) = l.accept() {
+            script(s);
+        }
+    });
+    addr
+}
+
+fn driver_against(addr: std::net::SocketAddr) -> Result<Driver, DriverError> {
+    Driver::connect(DriverConfig {
+        host: "127.0.0.1".into(),
+        rtde_port: addr.port(),
+        secondary_port: addr.port(),
+        dashboard_port: addr.port(),
+        startup_timeout_s: 1.0,
+        stale_wall_s: 0.2,
+        ..DriverConfig::default()
+    })
+}
+
+/// Answer negotiation like a robot, then hand over to `then`.
+fn negotiate(
+    mut s: std::net::TcpStream,
+    outputs: Option<Vec<SetupEntry>>,
+    then: impl Fn(&mut std::net::TcpStream),
+) {
+    let mut r = PacketReader::new(s.try_clone().unwrap());
+    while let Ok((k, p)) = r.read_packet(Duration::from_secs(2)) {
+        let Ok(m) = ClientMessage::decode(k, &p, 2) else {
+            return;
+        };
+        let reply = match m {
+            ClientMessage::RequestProtocolVersion(_) => {
+                ServerMessage::ProtocolVersionAccepted(true)
+            }
+            ClientMessage::GetControllerVersion => ServerMessage::ControllerVersion {
+                major: 5,
+                minor: 21,
+                bugfix: 0,
+                build: 0,
+            },
+            ClientMessage::SetupOutputs { names, .. } => ServerMessage::OutputsSetup {
+                recipe_id: Some(1),
+                entries: outputs.clone().unwrap_or_else(|| {
+                    names
+                        .iter()
+                        .map(|n| SetupEntry::Type(Robot::output_type(n).unwrap()))
+                        .collect()
+                }),
+            },
+            ClientMessage::SetupInputs(names) => ServerMessage::InputsSetup {
+                recipe_id: 2,
+                entries: names
+                    .iter()
+                    .map(|n| SetupEntry::Type(Robot::input_type(n).unwrap()))
+                    .collect(),
+            },
+            ClientMessage::Start => {
+                let (k, p) = ServerMessage::StartAccepted(true).encode(2);
+                s.write_all(&frame(k, &p).unwrap()).unwrap();
+                then(&mut s);
+                return;
+            }
+            _ => continue,
+        };
+        let (k, p) = reply.encode(2);
+        if s.write_all(&frame(k, &p).unwrap()).is_err() {
+            return;
+        }
+    }
+}
+
+#[test]
+fn misbehaving_servers_give_errors_not_panics_or_hangs() {
+    let started = Instant::now();
+    // Garbage from the first byte.
+    let addr = fake_server(|mut s| {
+        let _ = s.write_all(&[0xff; 64]);
+        std::thread::sleep(Duration::from_millis(500));
+    });
+    assert!(driver_against(addr).is_err());
+    // A header announcing a size smaller than itself.
+    let addr = fake_server(|mut s| {
+        let _ = s.write_all(&[0, 2, b'V']);
+        std::thread::sleep(Duration::from_millis(500));
+    });
+    assert!(matches!(
+        driver_against(addr),
+        Err(DriverError::Rtde(crate::rtde::RtdeError::BadSize(2)))
+    ));
+    // Silence.
+    let addr = fake_server(|_s| std::thread::sleep(Duration::from_millis(3000)));
+    assert!(matches!(
+        driver_against(addr),
+        Err(DriverError::Rtde(crate::rtde::RtdeError::Timeout(_)))
+    ));
+    // Unknown variables.
+    let addr = fake_server(|s| {
+        negotiate(
+            s,
+            Some(vec![SetupEntry::NotFound; OUTPUT_NAMES.len()]),
+            |_| {},
+        )
+    });
+    assert!(matches!(
+        driver_against(addr),
+        Err(DriverError::Rtde(crate::rtde::RtdeError::NotFound(_)))
+    ));
+    // Type list of the wrong length.
+    let addr =
+        fake_server(|s| negotiate(s, Some(vec![SetupEntry::Type(FieldType::Double)]), |_| {}));
+    assert!(driver_against(addr).is_err());
+    // Data packages of the wrong size once streaming.
+    let addr = fake_server(|s| {
+        negotiate(s, None, |s| {
+            let _ = s.write_all(&frame(b'U', &[1, 0, 0, 0]).unwrap());
+            std::thread::sleep(Duration::from_millis(500));
+        })
+    });
+    match driver_against(addr) {
+        Err(DriverError::NotReady(why)) => assert!(why.contains("recipe needs"), "{why}"),
+        other => panic!("{:?}", other.err()),
+    }
+    // Streaming stalls after negotiation.
+    let addr =
+        fake_server(|s| negotiate(s, None, |_| std::thread::sleep(Duration::from_millis(3000))));
+    assert!(driver_against(addr).is_err());
+    assert!(started.elapsed() < Duration::from_secs(30));
+}
