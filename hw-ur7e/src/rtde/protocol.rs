@@ -567,7 +567,10 @@ pub enum ServerMessage {
     },
 }
 
+/// Split a comma-separated list. One trailing comma is tolerated (the `ur_rtde` client sends
+/// one, and controllers accept it); any other empty name is kept, so that it is reported.
 fn split_names(s: &str) -> Vec<String> {
+    let s = s.strip_suffix(',').unwrap_or(s);
     if s.is_empty() {
         Vec::new()
     } else {
@@ -1103,6 +1106,20 @@ mod tests {
             Err(RtdeError::Closed)
         ));
         assert!(frame(b'U', &vec![0; 70_000]).is_err());
+    }
+
+    #[test]
+    fn trailing_comma_is_tolerated_other_empty_names_are_not() {
+        let m = ClientMessage::decode(b'I', b"input_int_register_24,", 2).unwrap();
+        assert_eq!(
+            m,
+            ClientMessage::SetupInputs(vec!["input_int_register_24".into()])
+        );
+        let m = ClientMessage::decode(b'I', b"a,,b", 2).unwrap();
+        assert_eq!(
+            m,
+            ClientMessage::SetupInputs(vec!["a".into(), String::new(), "b".into()])
+        );
     }
 
     #[test]

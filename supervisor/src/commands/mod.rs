@@ -1,0 +1,3 @@
+//! Subcommands of `usvla`, one module per area.
+
+pub mod twin;

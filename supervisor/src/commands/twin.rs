@@ -1,0 +1,52 @@
+//! `usvla twin serve [--config FILE]`: the UR7e twin on loopback (RTDE 30004, secondary 30002,
+//! dashboard 29999 unless the config says otherwise).
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use hw_ur7e::twin::{Twin, TwinConfig};
+
+/// `usvla twin ...`
+#[derive(clap::Args)]
+pub struct TwinArgs {
+    #[command(subcommand)]
+    command: TwinCommand,
+}
+
+#[derive(clap::Subcommand)]
+enum TwinCommand {
+    /// Serve the twin until interrupted. Prints one JSON line with the bound addresses.
+    Serve {
+        /// Twin config (TOML, see hw_ur7e::twin::TwinConfig); defaults when absent.
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+}
+
+/// Run a `usvla twin` command.
+pub fn run(args: TwinArgs) -> anyhow::Result<()> {
+    match args.command {
+        TwinCommand::Serve { config } => serve(config),
+    }
+}
+
+fn serve(config: Option<PathBuf>) -> anyhow::Result<()> {
+    let cfg = match &config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            TwinConfig::from_toml(&text).with_context(|| format!("in {}", path.display()))?
+        }
+        None => TwinConfig::default(),
+    };
+    let twin = Twin::start_configured(cfg)?;
+    let ready = serde_json::json!({
+        "rtde": twin.rtde_addr().to_string(),
+        "secondary": twin.secondary_addr().to_string(),
+        "dashboard": twin.dashboard_addr().to_string(),
+        "clock": twin.config().clock,
+    });
+    println!("{ready}");
+    twin.wait();
+    Ok(())
+}
