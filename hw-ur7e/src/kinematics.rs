@@ -471,7 +471,7 @@ impl Ur7e {
         let mut q = *seed;
         let mut err = pose_error(&self.fk(&q), tcp);
         for _ in 0..iterations {
-            if err.norm() < 1e-13 {
+            if err.fixed_rows::<3>(0).norm() < 1e-11 && err.fixed_rows::<3>(3).norm() < 1e-11 {
                 break;
             }
             let j = self.jacobian(&q);

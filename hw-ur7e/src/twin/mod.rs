@@ -449,8 +449,10 @@ fn real_time_loop(shared: Arc<Shared>) {
         let now = Instant::now();
         if next > now {
             std::thread::sleep(next - now);
-        } else if now - next > Duration::from_millis(100) {
-            // Far behind (machine stalled): do not burst to catch up.
+        } else {
+            // Late (the machine is loaded): never burst cycles to catch up, because a burst
+            // gives the driver no chance to answer between them, which no real controller
+            // does. Robot time then runs slightly slower than wall time.
             next = now;
         }
         next += period;
