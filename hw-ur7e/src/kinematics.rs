@@ -343,6 +343,17 @@ impl Ur7e {
         (frames, t * self.wrist_to_flange)
     }
 
+    /// Link frames in the base frame: index 0 the base, index i the child link of joint i
+    /// (shoulder, upper arm, forearm, wrist 1, wrist 2, wrist 3).
+    pub fn link_frames(&self, q: &Joints) -> [Isometry3<f64>; JOINTS + 1] {
+        let (frames, _) = self.joint_frames(q);
+        let mut out = [Isometry3::identity(); JOINTS + 1];
+        for i in 0..JOINTS {
+            out[i + 1] = frames[i] * Isometry3::rotation(self.axes[i] * q[i]);
+        }
+        out
+    }
+
     /// Flange (`tool0`) pose in the base frame.
     pub fn flange(&self, q: &Joints) -> Isometry3<f64> {
         self.joint_frames(q).1

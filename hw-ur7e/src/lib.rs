@@ -12,6 +12,7 @@ pub mod driver;
 #[cfg(test)]
 mod driver_tests;
 mod environment;
+pub mod geometry;
 pub mod kinematics;
 pub mod rtde;
 pub mod twin;
