@@ -5,7 +5,7 @@
 //! the mode to our control program's input registers.
 //!
 //! The only way to move the arm toward a new pose is [`Driver::command`] with a
-//! `safety_qp::VerifiedCommand`. The driver's own motions are a stop and a short back-off along
+//! [`safety_qp::VerifiedCommand`]. The driver's own motions are a stop and a short back-off along
 //! the probe axis (after a force reflex, or [`Driver::retract`]). Every fault latches: motion
 //! resumes only after a deliberate [`Driver::rearm`], never on its own.
 
@@ -631,8 +631,25 @@ impl Driver {
 
     /// Move toward a verified target: the arm reaches `target` one target period after this
     /// call (robot time), along a straight line from where it is commanded now.
-    // Public through `command(VerifiedCommand)` once safety-qp is merged; tests call it directly.
-    #[cfg_attr(not(test), allow(dead_code))]
+    /// The only way to move the arm toward a new pose: a command the safety verifier minted.
+    /// The arm reaches its target one target period (robot time) after the command is taken,
+    /// along a straight line from where it is commanded now. Refused while a fault is latched,
+    /// before the program is armed, for a tick not newer than the last, or for an unreachable
+    /// target.
+    pub fn command(&self, command: safety_qp::VerifiedCommand) -> Result<(), DriverError> {
+        let pose = command.target_pose();
+        let r = self.command_pose(command.tick(), pose);
+        if r.is_ok() {
+            tracing::trace!(
+                tick = command.tick(),
+                limits = command.limits_hash(),
+                "verified command taken"
+            );
+        }
+        r
+    }
+
+    /// The motion core behind [`Driver::command`] (tests drive it directly with poses).
     pub(crate) fn command_pose(
         &self,
         tick: u64,

@@ -475,3 +475,76 @@ fn misbehaving_servers_give_errors_not_panics_or_hangs() {
     assert!(driver_against(addr).is_err());
     assert!(started.elapsed() < Duration::from_secs(30));
 }
+
+#[test]
+fn verified_commands_from_the_safety_filter_move_the_arm() {
+    use safety_qp::{
+        FilterSettings, FilterState, JointState, Limits, Pose, SafetyFilter, Step, StiffnessBounds,
+        Wrench,
+    };
+    let twin = Twin::start(TwinConfig::ephemeral(Clock::LockStep), Box::new(FreeSpace)).unwrap();
+    let driver = Driver::connect(DriverConfig {
+        tick_sync: true,
+        ..config(&twin)
+    })
+    .unwrap();
+    let mut filter = SafetyFilter::new(Limits::default(), FilterSettings::default()).unwrap();
+    let kin = driver.kinematics().clone();
+    let start = driver.state().unwrap();
+    let mut commanded = Pose::from_isometry(&kin.fk(&start.q));
+    let mut previous = Step::default();
+    let rx = driver.subscribe();
+    let mut next_s = start.timestamp_s;
+    let mut tick = 0;
+    while tick < 30 {
+        let s = rx.recv_timeout(Duration::from_secs(5)).unwrap();
+        if s.timestamp_s + 1e-9 < next_s {
+            continue;
+        }
+        let j = kin.jacobian(&s.q);
+        let limits = kin.limits();
+        let state = FilterState {
+            tick,
+            tick_period_s: 1.0 / 15.0,
+            commanded_pose: commanded,
+            previous_step: previous,
+            measured_pose: Pose::from_isometry(&s.tcp_pose),
+            measured_wrench: Wrench {
+                force_n: [s.tcp_force[0], s.tcp_force[1], s.tcp_force[2]],
+                torque_n_m: [0.0; 3],
+            },
+            measurement_age_s: 0.002,
+            joints: JointState {
+                positions_rad: s.q,
+                jacobian: std::array::from_fn(|r| std::array::from_fn(|c| j[(r, c)])),
+                lower_rad: std::array::from_fn(|i| limits[i].lower_rad),
+                upper_rad: std::array::from_fn(|i| limits[i].upper_rad),
+            },
+            contact_normal: None,
+            stiffness: StiffnessBounds {
+                lower_n_m: 200.0,
+                upper_n_m: 2000.0,
+            },
+            surface: None,
+            scanning: false,
+        };
+        // Nominal: 1 mm per tick along x (15 mm/s), inside the free-space speed limit.
+        let decision = filter.tick(&state, &[0.001, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        let command = decision
+            .command()
+            .expect("a free-space step verifies")
+            .clone();
+        previous = command.step();
+        commanded = command.target();
+        driver.command(command).unwrap();
+        next_s = s.timestamp_s + 1.0 / 15.0;
+        tick += 1;
+    }
+    let end = wait_robot(&driver, "settle", |s| s.qd.iter().all(|v| v.abs() < 1e-5));
+    let moved = end.tcp_pose.translation.vector - kin.fk(&start.q).translation.vector;
+    assert!(
+        (moved.x - 0.030).abs() < 1e-3 && moved.y.abs() < 1e-3 && moved.z.abs() < 1e-3,
+        "moved {moved:?}"
+    );
+    assert!(driver.fault().is_none(), "{:?}", driver.fault());
+}

@@ -1,3 +1,5 @@
-//! Subcommands of `usvla`, one module per area.
+//! One module per `usvla` subcommand.
 
+pub mod demo;
+pub mod safety;
 pub mod twin;

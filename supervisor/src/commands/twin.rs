@@ -24,9 +24,9 @@ enum TwinCommand {
 }
 
 /// Run a `usvla twin` command.
-pub fn run(args: TwinArgs) -> anyhow::Result<()> {
+pub fn run(args: TwinArgs) -> anyhow::Result<std::process::ExitCode> {
     match args.command {
-        TwinCommand::Serve { config } => serve(config),
+        TwinCommand::Serve { config } => serve(config).map(|()| std::process::ExitCode::SUCCESS),
     }
 }
 
