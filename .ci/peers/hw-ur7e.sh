@@ -5,7 +5,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 BIN="${CARGO_TARGET_DIR:-target}/release/usvla"
-[ -x "$BIN" ] || { echo "hw-ur7e peer: $BIN not built (cargo build --release --workspace)" >&2; exit 1; }
+[ -x "$BIN" ] || cargo build --release -p supervisor --bin usvla
 [ -x .venv/bin/python ] || python3 -m venv .venv
 .venv/bin/python -c "import rtde_receive" 2>/dev/null || .venv/bin/pip install -q "ur_rtde==1.6.5"
 

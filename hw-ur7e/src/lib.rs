@@ -2,6 +2,13 @@
 //! control program and its register contract, the 500 Hz driver, and a twin of the robot that
 //! speaks the same protocols (RTDE, secondary interface, dashboard) over real sockets.
 //!
+//! Modules: [`kinematics`] (URDF, FK, Jacobian, IK), [`geometry`] (link collision hulls),
+//! [`rtde`] (wire format and client), [`contract`] (the control program's registers),
+//! [`driver`] (the 500 Hz driver), [`dashboard`] (dashboard client, program upload) and
+//! [`twin`] (the in-process robot). See `README.md` beside this crate for the twin's config,
+//! the RTDE fields it serves and the dashboard subset, and `urscript/CONTRACT.md` for the
+//! register contract.
+//!
 //! This crate must never move the arm with anything but a `safety_qp::VerifiedCommand`: the
 //! driver's only motion API takes one, and the driver's own motions are limited to stopping and
 //! backing off along the probe axis.

@@ -414,7 +414,10 @@ impl RtdeClient {
     }
 
     /// Open a fresh connection to the same robot and replay negotiation, recipes and start.
+    /// The old socket is closed first; input registers it held may stay `IN_USE` until the
+    /// robot notices, so input setup is retried for up to about a second.
     pub fn reconnect(&mut self) -> Result<(), RtdeError> {
+        self.shutdown();
         let mut fresh = Self::connect(self.addr, self.options.clone())?;
         fresh.negotiate_protocol()?;
         for r in self.outputs.clone() {
@@ -423,7 +426,19 @@ impl RtdeClient {
         }
         for r in self.inputs.clone() {
             let names: Vec<&str> = r.names.iter().map(String::as_str).collect();
-            fresh.setup_inputs(&names)?;
+            let mut attempt = 0;
+            loop {
+                match fresh.setup_inputs(&names) {
+                    Err(RtdeError::InUse(_)) if attempt < 20 => {
+                        attempt += 1;
+                        std::thread::sleep(Duration::from_millis(50));
+                    }
+                    other => {
+                        other?;
+                        break;
+                    }
+                }
+            }
         }
         if self.started {
             fresh.start()?;

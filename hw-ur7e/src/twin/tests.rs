@@ -333,3 +333,29 @@ fn config_parses_and_rejects_nonsense() {
     assert!(TwinConfig::from_toml("wat = 1").is_err());
     assert!(TwinConfig::from_toml("initial_q_rad = [0.0, 0.0, 9.0, 0.0, 0.0, 0.0]").is_err());
 }
+
+#[test]
+fn client_reconnects_with_the_same_recipes() {
+    let twin = Twin::start(TwinConfig::ephemeral(Clock::RealTime), Box::new(FreeSpace)).unwrap();
+    let mut c = RtdeClient::connect_negotiated(twin.rtde_addr(), opts()).unwrap();
+    c.setup_outputs(&["timestamp", "input_int_register_30"], 250.0)
+        .unwrap();
+    let inputs = c.setup_inputs(&["input_int_register_30"]).unwrap();
+    c.start().unwrap();
+    let (_, before) = c.receive_data().unwrap();
+    c.reconnect().unwrap();
+    let inputs_again = c.output_recipes().len();
+    assert_eq!(inputs_again, 1);
+    // The input register was released by the old connection and is ours again.
+    c.send_inputs(&inputs, &[Value::Int32(7)]).unwrap();
+    let mut seen = false;
+    for _ in 0..100 {
+        let (_, v) = c.receive_data().unwrap();
+        assert!(v[0].as_f64().unwrap() > before[0].as_f64().unwrap());
+        if v[1] == Value::Int32(7) {
+            seen = true;
+            break;
+        }
+    }
+    assert!(seen, "inputs flow after the reconnect");
+}
