@@ -22,9 +22,9 @@ use serde::{Deserialize, Serialize};
 use crate::contract::{self, Mode, Status};
 use crate::dashboard::{DashboardClient, DashboardError, upload_program};
 use crate::kinematics::{Joints, KinematicsError, ProbeTool, Ur7e, interpolate_pose, pose_from_ur};
+use crate::modes::{runtime_state, safety_mode};
 use crate::rtde::protocol::{MessageLevel, RtdeError};
 use crate::rtde::{ClientOptions, Recipe, RtdeClient, Value};
-use crate::twin::robot::{runtime_state, safety_mode};
 
 /// Variables the driver reads each cycle, in recipe order.
 pub const OUTPUT_NAMES: [&str; 18] = [

@@ -21,6 +21,7 @@ mod driver_tests;
 mod environment;
 pub mod geometry;
 pub mod kinematics;
+pub mod modes;
 pub mod rtde;
 pub mod twin;
 

@@ -9,31 +9,7 @@ use crate::environment::Environment;
 use crate::kinematics::{Joints, Ur7e, pose_to_ur};
 use crate::rtde::protocol::{FieldType, Value};
 
-/// Robot modes (RTDE `robot_mode`).
-pub mod robot_mode {
-    /// Power off.
-    pub const POWER_OFF: i32 = 3;
-    /// Powered, brakes engaged.
-    pub const IDLE: i32 = 5;
-    /// Powered, brakes released.
-    pub const RUNNING: i32 = 7;
-}
-
-/// Safety modes (RTDE `safety_mode` and `safety_status`).
-pub mod safety_mode {
-    /// Normal.
-    pub const NORMAL: i32 = 1;
-    /// Protective stop.
-    pub const PROTECTIVE_STOP: i32 = 3;
-}
-
-/// Runtime states (RTDE `runtime_state`).
-pub mod runtime_state {
-    /// No program running.
-    pub const STOPPED: u32 = 1;
-    /// Program running.
-    pub const PLAYING: u32 = 2;
-}
+pub use crate::modes::{robot_mode, runtime_state, safety_mode};
 
 /// Seconds a protective stop must last before it may be unlocked.
 pub const PROTECTIVE_UNLOCK_DELAY_S: f64 = 5.0;
