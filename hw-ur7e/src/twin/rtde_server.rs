@@ -138,7 +138,8 @@ pub(crate) fn publish(shared: &Shared, robot: &mut Robot) {
 pub(crate) fn serve(shared: Arc<Shared>, stream: TcpStream) {
     let peer = stream.peer_addr().ok();
     let _ = stream.set_read_timeout(Some(Duration::from_millis(100)));
-    let _ = stream.set_write_timeout(Some(Duration::from_millis(200)));
+    // A client that stops reading is dropped after 50 ms rather than stalling the robot loop.
+    let _ = stream.set_write_timeout(Some(Duration::from_millis(50)));
     let Ok(writer) = stream.try_clone() else {
         return;
     };
