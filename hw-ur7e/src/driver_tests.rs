@@ -558,3 +558,22 @@ fn verified_commands_from_the_safety_filter_move_the_arm() {
     );
     assert!(driver.fault().is_none(), "{:?}", driver.fault());
 }
+
+#[test]
+fn driver_works_over_protocol_v1_at_125_hz() {
+    let cfg = TwinConfig {
+        max_protocol_version: 1,
+        ..TwinConfig::ephemeral(Clock::LockStep)
+    };
+    let twin = Twin::start(cfg, Box::new(FreeSpace)).unwrap();
+    let driver = Driver::connect(config(&twin)).unwrap();
+    let s = driver.state().unwrap();
+    let home = driver.kinematics().fk(&s.q);
+    let target = home * Isometry3::translation(0.0, 0.0, -0.002);
+    driver.command_pose(1, target).unwrap();
+    let end = wait_robot(&driver, "move over v1", |x| {
+        x.timestamp_s > s.timestamp_s + 1.0 && x.qd.iter().all(|v| v.abs() < 1e-5)
+    });
+    assert!((end.tcp_pose.translation.vector - target.translation.vector).norm() < 1e-4);
+    assert!(driver.fault().is_none(), "{:?}", driver.fault());
+}
