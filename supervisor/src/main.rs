@@ -23,6 +23,9 @@ enum Command {
     /// The safety filter as a command-line tool.
     #[command(subcommand)]
     Safety(commands::safety::SafetyCommand),
+    /// The virtual patient: render its images.
+    #[command(subcommand)]
+    Sim(commands::sim::SimCommand),
     /// The UR7e digital twin.
     Twin(commands::twin::TwinArgs),
 }
@@ -36,6 +39,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Demo(args) => commands::demo::run(&args),
         Command::Safety(command) => commands::safety::run(command),
+        Command::Sim(command) => commands::sim::run(command).map(|()| ExitCode::SUCCESS),
         Command::Twin(args) => commands::twin::run(args),
     };
     match result {

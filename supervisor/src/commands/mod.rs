@@ -2,4 +2,5 @@
 
 pub mod demo;
 pub mod safety;
+pub mod sim;
 pub mod twin;
