@@ -1,11 +1,31 @@
-//! The UR7e side of the supervisor: what the robot twin needs from the world it touches.
+//! The UR7e side of the supervisor: kinematics from the shipped URDF, the RTDE client, our URScript
+//! control program and its register contract, the 500 Hz driver, and a twin of the robot that
+//! speaks the same protocols (RTDE, secondary interface, dashboard) over real sockets.
 //!
-//! At this stage the crate holds the twin's [`Environment`] contract (the contact wrench the
-//! twin's force sensor reads) and the spring plane used by tests. Kinematics, the RTDE client,
-//! the URScript control program, the driver and the twin server arrive with issue 3.
+//! Modules: [`kinematics`] (URDF, FK, Jacobian, IK), [`geometry`] (link collision hulls),
+//! [`rtde`] (wire format and client), [`contract`] (the control program's registers),
+//! [`driver`] (the 500 Hz driver), [`dashboard`] (dashboard client, program upload) and
+//! [`twin`] (the in-process robot). See `README.md` beside this crate for the twin's config,
+//! the RTDE fields it serves and the dashboard subset, and `urscript/CONTRACT.md` for the
+//! register contract.
 //!
-//! This crate must never move the arm with anything but a `safety_qp::VerifiedCommand`.
+//! This crate must never move the arm with anything but a `safety_qp::VerifiedCommand`: the
+//! driver's only motion API takes one, and the driver's own motions are limited to stopping and
+//! backing off along the probe axis.
 
+pub mod contract;
+pub mod dashboard;
+pub mod driver;
+#[cfg(test)]
+mod driver_tests;
 mod environment;
+pub mod geometry;
+pub mod kinematics;
+pub mod modes;
+pub mod rtde;
+pub mod twin;
 
+pub use driver::{Driver, DriverConfig, DriverError, Fault, RobotState};
 pub use environment::{ContactSample, Environment, SpringPlane};
+pub use kinematics::{ProbeTool, Ur7e};
+pub use twin::{Twin, TwinConfig};

@@ -28,6 +28,8 @@ enum Command {
     /// The virtual patient: render its images.
     #[command(subcommand)]
     Sim(commands::sim::SimCommand),
+    /// The UR7e digital twin.
+    Twin(commands::twin::TwinArgs),
 }
 
 fn main() -> ExitCode {
@@ -43,6 +45,7 @@ fn main() -> ExitCode {
         Command::Safety(command) => commands::safety::run(command),
         Command::Policy(args) => commands::policy::run(args).map(|()| ExitCode::SUCCESS),
         Command::Sim(command) => commands::sim::run(command).map(|()| ExitCode::SUCCESS),
+        Command::Twin(args) => commands::twin::run(args),
     };
     match result {
         Ok(code) => code,

@@ -4,3 +4,4 @@ pub mod demo;
 pub mod policy;
 pub mod safety;
 pub mod sim;
+pub mod twin;
