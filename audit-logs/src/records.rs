@@ -1,0 +1,565 @@
+//! Payloads of the session log: the supervisor's decision records, the audit records of the
+//! chain itself, and the Foxglove well-known message types in their JSON form.
+//!
+//! Every message on every channel is a JSON object whose first member is `"audit"` (a
+//! [`ChainLink`]); the rest of the object is one of the payloads below. The JSON schema of each
+//! channel (schema encoding `jsonschema`) is derived from [`Envelope`] of the payload type.
+
+use std::collections::BTreeMap;
+
+use base64::Engine as _;
+use schemars::JsonSchema;
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+/// Topics written by the session writer.
+pub mod topics {
+    /// Session start ([`super::SessionStart`]), always record 0.
+    pub const SESSION: &str = "/audit/session";
+    /// Channel descriptions ([`super::ChannelInfo`]).
+    pub const CHANNEL: &str = "/audit/channel";
+    /// Attachment descriptions ([`super::AttachmentInfo`]).
+    pub const ATTACHMENT: &str = "/audit/attachment";
+    /// Signed checkpoints ([`super::Checkpoint`]).
+    pub const CHECKPOINT: &str = "/audit/checkpoint";
+    /// Records the writer had to refuse ([`super::Gap`]).
+    pub const GAP: &str = "/audit/gap";
+    /// Signed session end ([`super::SessionEnd`]).
+    pub const END: &str = "/audit/end";
+    /// One record per supervisor tick ([`super::TickRecord`]).
+    pub const TICK: &str = "/supervisor/tick";
+    /// One record per policy chunk ([`super::ChunkRecord`]).
+    pub const CHUNK: &str = "/supervisor/chunk";
+    /// Supervisor state transitions ([`super::StateTransition`]).
+    pub const STATE: &str = "/supervisor/state";
+    /// Operator actions ([`super::OperatorAction`]).
+    pub const OPERATOR: &str = "/supervisor/operator";
+    /// Faults ([`super::FaultRecord`]).
+    pub const FAULT: &str = "/supervisor/fault";
+    /// Robot state at the robot's rate ([`super::RobotStateRecord`]).
+    pub const ROBOT_STATE: &str = "/robot/state";
+    /// Text log lines ([`super::LogLine`], `foxglove.Log`).
+    pub const LOG: &str = "/log";
+}
+
+/// Schema name of each audit/supervisor payload, and the name Foxglove recognises for the
+/// well-known types.
+pub trait Payload: Serialize + for<'de> Deserialize<'de> + JsonSchema {
+    /// Schema name written into the MCAP schema record.
+    const SCHEMA_NAME: &'static str;
+}
+
+/// The link every record carries: its position in the chain and the SHA-256 (hex) of the
+/// previous record's stored bytes (all zeros for record 0).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+pub struct ChainLink {
+    /// Position in the chain, equal to the MCAP message sequence number.
+    pub seq: u64,
+    /// Lower-case hex SHA-256 of the previous record (see [`crate::chain::record_digest`]).
+    pub prev: String,
+}
+
+/// A payload together with its chain link, as stored. Used for schemas and for reading.
+#[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
+pub struct Envelope<T> {
+    /// The chain link.
+    pub audit: ChainLink,
+    /// The payload's own fields.
+    #[serde(flatten)]
+    pub body: T,
+}
+
+/// Identity of the policy that drove the session.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct PolicyIdentity {
+    /// Plugin name (`expert`, `usvla`, `openpi://host:port`, ...).
+    pub name: String,
+    /// Version string reported by the policy.
+    pub version: String,
+    /// SHA-256 of the weights, where the manifest gives one.
+    pub weights_sha256: Option<String>,
+}
+
+/// Record 0: who, what and when. Never contains a patient's name: only a pseudonym.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct SessionStart {
+    /// Log format identifier, [`crate::FORMAT`].
+    pub format: String,
+    /// Session identifier.
+    pub session_id: String,
+    /// Pseudonym of the subject (never a name).
+    pub subject_pseudonym: String,
+    /// Software version of the supervisor.
+    pub software_version: String,
+    /// Build identifier (commit, profile).
+    pub build: String,
+    /// Host name of the machine that ran the session.
+    pub host: String,
+    /// Wall-clock start, RFC 3339 UTC.
+    pub utc_start: String,
+    /// Robot clock at the start, ns.
+    pub robot_time_start_ns: u64,
+    /// Hex ed25519 public key that signs this session's checkpoints.
+    pub public_key: String,
+    /// The policy, where known.
+    pub policy: Option<PolicyIdentity>,
+    /// SHA-256 of the limits in force (hex), where known.
+    pub limits_sha256: Option<String>,
+    /// Longest robot-time span between signed checkpoints, ns.
+    pub checkpoint_interval_ns: u64,
+}
+
+impl Payload for SessionStart {
+    const SCHEMA_NAME: &'static str = "usvla.audit.SessionStart";
+}
+
+/// Describes one channel, so that topics, encodings and schemas are covered by the chain.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+pub struct ChannelInfo {
+    /// MCAP channel id.
+    pub channel_id: u16,
+    /// Topic.
+    pub topic: String,
+    /// Message encoding (`json`).
+    pub message_encoding: String,
+    /// Schema name.
+    pub schema_name: String,
+    /// Schema encoding (`jsonschema`).
+    pub schema_encoding: String,
+    /// Hex SHA-256 of the schema data.
+    pub schema_sha256: String,
+}
+
+impl Payload for ChannelInfo {
+    const SCHEMA_NAME: &'static str = "usvla.audit.ChannelInfo";
+}
+
+/// Describes one MCAP attachment, so that its content is covered by the chain.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+pub struct AttachmentInfo {
+    /// Attachment name (`config.toml`, `limits.toml`, `ur7e.urdf`, ...).
+    pub name: String,
+    /// Media type.
+    pub media_type: String,
+    /// Length in bytes.
+    pub size_bytes: u64,
+    /// Hex SHA-256 of the content.
+    pub sha256: String,
+}
+
+impl Payload for AttachmentInfo {
+    const SCHEMA_NAME: &'static str = "usvla.audit.AttachmentInfo";
+}
+
+/// A signed checkpoint over the chain so far.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+pub struct Checkpoint {
+    /// Checkpoint number, from 0.
+    pub index: u64,
+    /// Robot time of the checkpoint, ns.
+    pub robot_time_ns: u64,
+    /// Hex ed25519 signature of [`crate::chain::checkpoint_message`].
+    pub signature: String,
+}
+
+impl Payload for Checkpoint {
+    const SCHEMA_NAME: &'static str = "usvla.audit.Checkpoint";
+}
+
+/// Written when the queue refused records: they are not in the log, and this says how many.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+pub struct Gap {
+    /// Robot time at which the gap was noticed, ns.
+    pub robot_time_ns: u64,
+    /// Records refused since the previous gap record.
+    pub rejected: u64,
+    /// Records refused since the session start.
+    pub rejected_total: u64,
+}
+
+impl Payload for Gap {
+    const SCHEMA_NAME: &'static str = "usvla.audit.Gap";
+}
+
+/// The signed last record of a session.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+pub struct SessionEnd {
+    /// Robot time at the end, ns.
+    pub robot_time_ns: u64,
+    /// Why the session ended.
+    pub reason: String,
+    /// Checkpoints written before this record.
+    pub checkpoints: u64,
+    /// Records refused by a full queue during the session.
+    pub rejected_total: u64,
+    /// Hex ed25519 signature of [`crate::chain::end_message`].
+    pub signature: String,
+}
+
+impl Payload for SessionEnd {
+    const SCHEMA_NAME: &'static str = "usvla.audit.SessionEnd";
+}
+
+/// The independent verifier's verdict on the final command.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct VerifierVerdict {
+    /// Whether every limit held.
+    pub passed: bool,
+    /// Limits that failed, by name.
+    pub violations: Vec<String>,
+}
+
+/// What left the supervisor on this tick.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum TickOutcome {
+    /// A verified command went to the driver.
+    Command {
+        /// TCP pose target: x, y, z (m), rotation vector (rad), base frame.
+        target_pose: [f64; 6],
+    },
+    /// A fallback went to the driver instead.
+    Fallback {
+        /// `hold` or `retract`.
+        fallback: String,
+        /// Why (infeasible, solver failure, timeout, verifier rejection, ...).
+        reason: String,
+        /// TCP pose target of the fallback, where it moves.
+        target_pose: Option<[f64; 6]>,
+    },
+}
+
+/// Measurements the summary reads, taken when the tick was decided.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct TickMeasurements {
+    /// Contact force along the probe axis, N.
+    pub force_n: f64,
+    /// Distance from the probe face to the registered body surface, m (negative: indentation).
+    pub surface_distance_m: Option<f64>,
+    /// Tilt of the probe axis from its reference axis, rad.
+    pub tilt_rad: f64,
+}
+
+/// Every decision of one 15 Hz tick.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct TickRecord {
+    /// Tick number (contiguous from the first tick of the session).
+    pub tick: u64,
+    /// Robot time of the tick, ns.
+    pub robot_time_ns: u64,
+    /// Supervisor state during the tick.
+    pub supervisor_state: String,
+    /// The safety filter's input (`safety_qp::FilterRequest` as JSON).
+    pub request: serde_json::Value,
+    /// The safety filter's decision as JSON (null if the filter did not run).
+    pub decision: serde_json::Value,
+    /// The independent verifier's verdict.
+    pub verifier: VerifierVerdict,
+    /// Constraints that changed the nominal step (empty: it passed unchanged).
+    pub interventions: Vec<String>,
+    /// Command sent or fallback.
+    pub outcome: TickOutcome,
+    /// Measurements at decision time.
+    pub measured: TickMeasurements,
+}
+
+impl Payload for TickRecord {
+    const SCHEMA_NAME: &'static str = "usvla.supervisor.Tick";
+}
+
+/// One policy chunk and what the chunk QP made of it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct ChunkRecord {
+    /// Chunk number within the session.
+    pub chunk_index: u64,
+    /// Tick of the observation the chunk came from.
+    pub obs_tick: u64,
+    /// Robot time at arrival, ns.
+    pub robot_time_ns: u64,
+    /// SHA-256 (hex) of each observation input, by name (`side_camera`, `state`, ...).
+    pub observation_digests: BTreeMap<String, String>,
+    /// The policy's raw actions, one row per step.
+    pub raw_actions: Vec<Vec<f64>>,
+    /// The chunk QP's input as JSON.
+    pub request: serde_json::Value,
+    /// The chunk QP's decision as JSON (null if the chunk was rejected before the QP).
+    pub decision: serde_json::Value,
+    /// Whether the chunk was accepted for execution.
+    pub accepted: bool,
+    /// Why it was rejected, where it was.
+    pub rejection: Option<String>,
+}
+
+impl Payload for ChunkRecord {
+    const SCHEMA_NAME: &'static str = "usvla.supervisor.Chunk";
+}
+
+/// A supervisor state transition.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+pub struct StateTransition {
+    /// Robot time, ns.
+    pub robot_time_ns: u64,
+    /// State left.
+    pub from: String,
+    /// State entered.
+    pub to: String,
+    /// Why.
+    pub reason: String,
+}
+
+impl Payload for StateTransition {
+    const SCHEMA_NAME: &'static str = "usvla.supervisor.StateTransition";
+}
+
+/// An operator action on the console.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+pub struct OperatorAction {
+    /// Robot time, ns.
+    pub robot_time_ns: u64,
+    /// Operator role or pseudonym.
+    pub operator: String,
+    /// Action (`start`, `pause`, `stop`, `rearm`, ...).
+    pub action: String,
+    /// Free-form detail.
+    pub detail: String,
+}
+
+impl Payload for OperatorAction {
+    const SCHEMA_NAME: &'static str = "usvla.supervisor.OperatorAction";
+}
+
+/// A fault seen anywhere in the system.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+pub struct FaultRecord {
+    /// Robot time, ns.
+    pub robot_time_ns: u64,
+    /// Component (`driver`, `policy`, `qp`, `audit`, ...).
+    pub source: String,
+    /// Short machine-readable code.
+    pub code: String,
+    /// Human-readable message.
+    pub message: String,
+}
+
+impl Payload for FaultRecord {
+    const SCHEMA_NAME: &'static str = "usvla.supervisor.Fault";
+}
+
+/// One robot state package (500 Hz).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct RobotStateRecord {
+    /// Robot time, ns.
+    pub robot_time_ns: u64,
+    /// Joint positions, rad.
+    pub q_rad: [f64; 6],
+    /// Joint velocities, rad/s.
+    pub qd_rad_s: [f64; 6],
+    /// TCP pose: x, y, z (m), rotation vector (rad), base frame.
+    pub tcp_pose: [f64; 6],
+    /// TCP force (N) and torque (N·m), base frame.
+    pub tcp_wrench: [f64; 6],
+    /// UR robot mode.
+    pub robot_mode: i32,
+    /// UR safety mode.
+    pub safety_mode: i32,
+}
+
+impl Payload for RobotStateRecord {
+    const SCHEMA_NAME: &'static str = "usvla.robot.State";
+}
+
+// ---- Foxglove well-known schemas, JSON encoding -------------------------------------------
+
+/// `foxglove` timestamp: seconds and nanoseconds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+pub struct Time {
+    /// Seconds.
+    pub sec: u32,
+    /// Nanoseconds.
+    pub nsec: u32,
+}
+
+impl Time {
+    /// From nanoseconds (saturating at `u32::MAX` seconds).
+    pub fn from_ns(ns: u64) -> Self {
+        Time {
+            sec: u32::try_from(ns / 1_000_000_000).unwrap_or(u32::MAX),
+            nsec: (ns % 1_000_000_000) as u32,
+        }
+    }
+
+    /// To nanoseconds.
+    pub fn to_ns(self) -> u64 {
+        u64::from(self.sec) * 1_000_000_000 + u64::from(self.nsec)
+    }
+}
+
+/// `foxglove.Vector3`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct Vector3 {
+    /// x.
+    pub x: f64,
+    /// y.
+    pub y: f64,
+    /// z.
+    pub z: f64,
+}
+
+/// `foxglove.Quaternion`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct Quaternion {
+    /// x.
+    pub x: f64,
+    /// y.
+    pub y: f64,
+    /// z.
+    pub z: f64,
+    /// w.
+    pub w: f64,
+}
+
+/// `foxglove.Pose`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct Pose {
+    /// Position, m.
+    pub position: Vector3,
+    /// Orientation.
+    pub orientation: Quaternion,
+}
+
+/// `foxglove.PoseInFrame`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct PoseInFrame {
+    /// Robot time.
+    pub timestamp: Time,
+    /// Frame of the pose (`base`, `patient`).
+    pub frame_id: String,
+    /// The pose.
+    pub pose: Pose,
+}
+
+impl Payload for PoseInFrame {
+    const SCHEMA_NAME: &'static str = "foxglove.PoseInFrame";
+}
+
+/// `foxglove.FrameTransform`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct FrameTransform {
+    /// Robot time.
+    pub timestamp: Time,
+    /// Parent frame.
+    pub parent_frame_id: String,
+    /// Child frame.
+    pub child_frame_id: String,
+    /// Translation of the child in the parent, m.
+    pub translation: Vector3,
+    /// Rotation of the child in the parent.
+    pub rotation: Quaternion,
+}
+
+impl Payload for FrameTransform {
+    const SCHEMA_NAME: &'static str = "foxglove.FrameTransform";
+}
+
+/// Serde helpers: bytes as standard base64 (Foxglove's JSON form of `bytes`).
+mod b64 {
+    use super::*;
+
+    pub fn serialize<S: Serializer>(bytes: &[u8], s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(&base64::engine::general_purpose::STANDARD.encode(bytes))
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<u8>, D::Error> {
+        let text: std::borrow::Cow<'de, str> = Deserialize::deserialize(d)?;
+        base64::engine::general_purpose::STANDARD
+            .decode(text.as_bytes())
+            .map_err(serde::de::Error::custom)
+    }
+}
+
+/// `foxglove.RawImage`: an uncompressed image (ultrasound, side and wrist cameras).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+pub struct RawImage {
+    /// Robot time of acquisition.
+    pub timestamp: Time,
+    /// Camera frame.
+    pub frame_id: String,
+    /// Width, px.
+    pub width: u32,
+    /// Height, px.
+    pub height: u32,
+    /// Pixel encoding (`mono8`, `rgb8`, ...).
+    pub encoding: String,
+    /// Bytes per row.
+    pub step: u32,
+    /// Pixel data, base64 in JSON.
+    #[serde(with = "b64")]
+    #[schemars(with = "String")]
+    pub data: Vec<u8>,
+}
+
+impl Payload for RawImage {
+    const SCHEMA_NAME: &'static str = "foxglove.RawImage";
+}
+
+/// `foxglove.CompressedImage` (PNG or JPEG bytes).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+pub struct CompressedImage {
+    /// Robot time of acquisition.
+    pub timestamp: Time,
+    /// Camera frame.
+    pub frame_id: String,
+    /// Image bytes, base64 in JSON.
+    #[serde(with = "b64")]
+    #[schemars(with = "String")]
+    pub data: Vec<u8>,
+    /// `png`, `jpeg` or `webp`.
+    pub format: String,
+}
+
+impl Payload for CompressedImage {
+    const SCHEMA_NAME: &'static str = "foxglove.CompressedImage";
+}
+
+/// `foxglove.Log` severity levels.
+pub mod log_level {
+    /// Unknown.
+    pub const UNKNOWN: u8 = 0;
+    /// Debug.
+    pub const DEBUG: u8 = 1;
+    /// Info.
+    pub const INFO: u8 = 2;
+    /// Warning.
+    pub const WARNING: u8 = 3;
+    /// Error.
+    pub const ERROR: u8 = 4;
+    /// Fatal.
+    pub const FATAL: u8 = 5;
+}
+
+/// `foxglove.Log`: one text log line.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+pub struct LogLine {
+    /// Robot time.
+    pub timestamp: Time,
+    /// Level, see [`log_level`].
+    pub level: u8,
+    /// The message.
+    pub message: String,
+    /// Logger name.
+    pub name: String,
+    /// Source file.
+    pub file: String,
+    /// Source line.
+    pub line: u32,
+}
+
+impl Payload for LogLine {
+    const SCHEMA_NAME: &'static str = "foxglove.Log";
+}
+
+/// JSON schema of the stored form of payload `T`.
+pub fn schema_json<T: Payload>() -> Vec<u8> {
+    let schema = schemars::schema_for!(Envelope<T>);
+    // A derived schema is plain JSON; serialising it cannot fail.
+    serde_json::to_vec(&schema).unwrap_or_default()
+}

@@ -1,0 +1,135 @@
+//! `usvla audit verify|recover|summary|keygen` (DESIGN.md section 9).
+//!
+//! Every command prints JSON on stdout and a one-line verdict on stderr. Exit codes: 0 success
+//! (verified; recovered without a cut; summary of a complete file; key written), 3 a verify
+//! failure (tampered or corrupt), 4 incomplete (truncated, recovered with a cut, no session
+//! end, refused records), 1 an error (file missing, bad key), 2 bad usage.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{Context, Result};
+use clap::Subcommand;
+
+/// Exit code for an incomplete but intact session.
+const EXIT_INCOMPLETE: u8 = 4;
+
+/// `usvla audit ...`
+#[derive(Debug, Subcommand)]
+pub enum AuditCommand {
+    /// Check a session's integrity: CRCs, hash chain, signatures, checkpoints, completeness.
+    /// Exit 0 verified, 3 failed, 4 incomplete.
+    Verify {
+        /// The session file (.mcap).
+        file: PathBuf,
+        /// Public key file (hex) the session must be signed with. Without it the key embedded
+        /// in the file is used, which proves integrity but not authorship.
+        #[arg(long)]
+        public_key: Option<PathBuf>,
+        /// Cap on one record's length, bytes.
+        #[arg(long, default_value_t = audit_logs::reader::DEFAULT_RECORD_LIMIT)]
+        record_limit: usize,
+    },
+    /// Salvage every intact record of a file whose writer was killed into a new, valid MCAP
+    /// file with a marker where it was cut. Exit 0 nothing cut, 4 cut.
+    Recover {
+        /// The damaged session file.
+        file: PathBuf,
+        /// Where to write the recovered file (must not exist).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// JSON summary of a session: duration, ticks, chunks, interventions, fallbacks, extremes,
+    /// time per state, faults, policy and limits. Exit 4 if the file could not be read to its end.
+    Summary {
+        /// The session file.
+        file: PathBuf,
+    },
+    /// Generate an ed25519 key pair for signing sessions (`audit-signing.key`, `.pub`).
+    Keygen {
+        /// Directory for the key pair (created if missing; existing keys are never overwritten).
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+fn print_json(value: &impl serde::Serialize) -> Result<()> {
+    println!("{}", serde_json::to_string_pretty(value)?);
+    Ok(())
+}
+
+/// Runs one audit command.
+pub fn run(command: AuditCommand) -> Result<ExitCode> {
+    match command {
+        AuditCommand::Verify {
+            file,
+            public_key,
+            record_limit,
+        } => {
+            let key = public_key
+                .map(|p| audit_logs::load_public_key(&p))
+                .transpose()
+                .context("loading the public key")?;
+            let options = audit_logs::VerifyOptions {
+                public_key: key,
+                record_limit,
+                ..Default::default()
+            };
+            let report = audit_logs::verify(&file, &options)?;
+            print_json(&report)?;
+            eprintln!("{}", report.message);
+            Ok(ExitCode::from(report.status.exit_code() as u8))
+        }
+        AuditCommand::Recover { file, out } => {
+            let report = audit_logs::recover(&file, &out)?;
+            print_json(&report)?;
+            let cut = report.reason != "complete";
+            eprintln!(
+                "recovered {} records into {}{}",
+                report.records_kept,
+                out.display(),
+                if cut {
+                    format!(
+                        ", cut after record {} ({})",
+                        report
+                            .cut_after_record
+                            .map_or("none".into(), |n| n.to_string()),
+                        report.reason
+                    )
+                } else {
+                    String::new()
+                }
+            );
+            Ok(if cut {
+                ExitCode::from(EXIT_INCOMPLETE)
+            } else {
+                ExitCode::SUCCESS
+            })
+        }
+        AuditCommand::Summary { file } => {
+            let summary = audit_logs::summarise(&file)?;
+            print_json(&summary)?;
+            match &summary.read_problem {
+                Some(p) => {
+                    eprintln!("summary of the readable part only: {p}");
+                    Ok(ExitCode::from(EXIT_INCOMPLETE))
+                }
+                None => Ok(ExitCode::SUCCESS),
+            }
+        }
+        AuditCommand::Keygen { out } => {
+            let files = audit_logs::generate_keypair(&out)?;
+            print_json(&serde_json::json!({
+                "secret_key": files.secret.display().to_string(),
+                "public_key_file": files.public.display().to_string(),
+                "public_key": files.public_hex,
+            }))?;
+            eprintln!(
+                "wrote {} and {}",
+                files.secret.display(),
+                files.public.display()
+            );
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}

@@ -1,0 +1,2 @@
+//! The `usvla` subcommands, one module per area.
+pub mod audit;
