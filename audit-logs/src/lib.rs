@@ -7,6 +7,7 @@
 //!   ed25519, flushes and fsyncs at least every half second, and signs the session end.
 //! - [`verify()`] checks CRCs, the chain, the signatures, the checkpoint cadence and the
 //!   completeness of a session; [`recover()`] salvages a file whose writer was killed;
+//!   [`replay()`] re-runs the safety filter on every logged request and compares bit for bit;
 //!   [`summarise()`] tells what happened.
 //!
 //! Our own records are JSON with JSON schemas; images, poses, transforms and log lines use
@@ -22,6 +23,7 @@ pub mod chain;
 pub mod reader;
 pub mod records;
 pub mod recover;
+pub mod replay;
 pub mod summary;
 pub mod synthetic;
 pub mod verify;
@@ -30,6 +32,7 @@ pub mod writer;
 pub use chain::{generate_keypair, load_public_key, load_signing_key};
 pub use records::*;
 pub use recover::{RecoverReport, recover};
+pub use replay::{ReplayIssue, ReplayReport, replay};
 pub use summary::{SessionSummary, summarise};
 pub use verify::{VerifyOptions, VerifyReport, VerifyStatus, verify};
 pub use writer::{

@@ -1,9 +1,9 @@
-//! `usvla audit verify|recover|summary|keygen` (DESIGN.md section 9).
+//! `usvla audit verify|replay|recover|summary|keygen` (DESIGN.md section 9).
 //!
 //! Every command prints JSON on stdout and a one-line verdict on stderr. Exit codes: 0 success
 //! (verified; recovered without a cut; summary of a complete file; key written), 3 a verify
 //! failure (tampered or corrupt), 4 incomplete (truncated, recovered with a cut, no session
-//! end, refused records), 1 an error (file missing, bad key), 2 bad usage.
+//! end, refused records), 2 an error (file missing, bad key) or bad usage.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -29,6 +29,13 @@ pub enum AuditCommand {
         /// Cap on one record's length, bytes.
         #[arg(long, default_value_t = audit_logs::reader::DEFAULT_RECORD_LIMIT)]
         record_limit: usize,
+    },
+    /// Re-run the safety filter on every logged tick and chunk request and compare with the
+    /// logged decisions bit for bit. Exit 0 all reproduced, 3 a mismatch or an unreplayable
+    /// record, 4 nothing to replay or the file not readable to its end.
+    Replay {
+        /// The session file.
+        file: PathBuf,
     },
     /// Salvage every intact record of a file whose writer was killed into a new, valid MCAP
     /// file with a marker where it was cut. Exit 0 nothing cut, 4 cut.
@@ -79,6 +86,20 @@ pub fn run(command: AuditCommand) -> Result<ExitCode> {
             print_json(&report)?;
             eprintln!("{}", report.message);
             Ok(ExitCode::from(report.status.exit_code() as u8))
+        }
+        AuditCommand::Replay { file } => {
+            let report = audit_logs::replay(&file)?;
+            print_json(&report)?;
+            eprintln!(
+                "replayed {} tick and {} chunk decisions: {} identical, {} mismatched, {} unreplayable, {} without a filter run",
+                report.ticks_replayed,
+                report.chunks_replayed,
+                report.matched,
+                report.mismatches.len(),
+                report.unreplayable.len(),
+                report.not_run
+            );
+            Ok(ExitCode::from(report.exit_code() as u8))
         }
         AuditCommand::Recover { file, out } => {
             let report = audit_logs::recover(&file, &out)?;

@@ -1,2 +1,5 @@
-//! The `usvla` subcommands, one module per area.
+//! One module per `usvla` subcommand.
+
 pub mod audit;
+pub mod demo;
+pub mod safety;
