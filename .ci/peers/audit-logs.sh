@@ -5,6 +5,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-target}"
 USVLA="$CARGO_TARGET_DIR/release/usvla"
+[ -x "$USVLA" ] || cargo build --quiet --release -p supervisor
 
 if [ ! -x .venv/bin/python ]; then python3 -m venv .venv; fi
 .venv/bin/pip install --quiet --disable-pip-version-check "mcap==1.6.0" "lz4==4.4.5" "zstandard==0.26.0"
@@ -44,5 +45,35 @@ with open(path, "rb") as f:
 print(f"python mcap read {n} messages on {len(summary.channels)} channels, {len(schemas)} schemas: 1 passed, 0 failed")
 PY
 
-"$USVLA" audit verify "$work/session.mcap" > /dev/null
-echo "usvla audit verify: 1 passed, 0 failed"
+# The CLI's exit codes: 0 verified, 3 failed (tampered), 4 incomplete (truncated, recovered).
+expect() { # expect CODE COMMAND...
+  local want="$1"; shift
+  set +e; "$@" > "$work/out.json" 2> "$work/err.txt"; local got=$?; set -e
+  if [ "$got" != "$want" ]; then
+    echo "FAILED: $* exited $got, expected $want: $(cat "$work/err.txt")"; exit 1
+  fi
+  # Every outcome but an error (2) comes with a JSON report on stdout.
+  if [ "$want" != 2 ]; then python3 -c 'import json,sys; json.load(open(sys.argv[1]))' "$work/out.json"; fi
+}
+s="$work/session.mcap"
+expect 0 "$USVLA" audit verify "$s"
+expect 0 "$USVLA" audit summary "$s"
+python3 - "$s" "$work/flipped.mcap" "$work/cut.mcap" <<'PY'
+import sys
+data = open(sys.argv[1], "rb").read()
+flipped = bytearray(data); flipped[len(data) // 2] ^= 0x20
+open(sys.argv[2], "wb").write(flipped)
+open(sys.argv[3], "wb").write(data[: len(data) * 2 // 3])
+PY
+expect 3 "$USVLA" audit verify "$work/flipped.mcap"
+expect 4 "$USVLA" audit verify "$work/cut.mcap"
+expect 4 "$USVLA" audit recover "$work/cut.mcap" --out "$work/recovered.mcap"
+expect 4 "$USVLA" audit verify "$work/recovered.mcap"
+grep -q "cut after record" "$work/err.txt"
+# The scripted session's filter requests are illustrative, so replay must refuse them.
+expect 3 "$USVLA" audit replay "$s"
+expect 0 "$USVLA" audit keygen --out "$work/keys"
+expect 2 "$USVLA" audit keygen --out "$work/keys"
+# The recovered file is still readable by the independent reader.
+.venv/bin/python -c 'import sys; from mcap.reader import make_reader; r = make_reader(open(sys.argv[1], "rb"), validate_crcs=True); print(sum(1 for _ in r.iter_messages()), "messages recovered")' "$work/recovered.mcap"
+echo "usvla audit CLI exit codes: 1 passed, 0 failed"
