@@ -493,7 +493,7 @@ pub struct RawImage {
     pub step: u32,
     /// Pixel data, base64 in JSON.
     #[serde(with = "b64")]
-    #[schemars(with = "String")]
+    #[schemars(with = "String", extend("contentEncoding" = "base64"))]
     pub data: Vec<u8>,
 }
 
@@ -510,7 +510,7 @@ pub struct CompressedImage {
     pub frame_id: String,
     /// Image bytes, base64 in JSON.
     #[serde(with = "b64")]
-    #[schemars(with = "String")]
+    #[schemars(with = "String", extend("contentEncoding" = "base64"))]
     pub data: Vec<u8>,
     /// `png`, `jpeg` or `webp`.
     pub format: String,
