@@ -110,10 +110,20 @@ fn clean_session_verifies_and_every_record_type_round_trips() {
             .all(|s| s.2 == "jsonschema"
                 && serde_json::from_slice::<serde_json::Value>(&s.3).is_ok())
     );
-    let raw = c.schemas.iter().find(|s| s.1 == "foxglove.RawImage").unwrap();
+    let raw = c
+        .schemas
+        .iter()
+        .find(|s| s.1 == "foxglove.RawImage")
+        .unwrap();
     let raw: serde_json::Value = serde_json::from_slice(&raw.3).unwrap();
-    assert_eq!(raw["properties"]["data"]["contentEncoding"], "base64", "{raw}");
-    assert_eq!(raw["properties"]["audit"]["$ref"], "#/$defs/ChainLink", "{raw}");
+    assert_eq!(
+        raw["properties"]["data"]["contentEncoding"], "base64",
+        "{raw}"
+    );
+    assert_eq!(
+        raw["properties"]["audit"]["$ref"], "#/$defs/ChainLink",
+        "{raw}"
+    );
 }
 
 #[test]
