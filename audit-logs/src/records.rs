@@ -41,6 +41,36 @@ pub mod topics {
     pub const LOG: &str = "/log";
 }
 
+/// JSON has no NaN or infinity: serde_json writes a non-finite `f64` as `null`. These read
+/// `null` back as NaN, so that a record holding a non-finite value (a policy that returned NaN,
+/// a failed sensor) still round-trips and verifies. Infinities come back as NaN.
+pub mod lenient_f64 {
+    use serde::{Deserialize, Deserializer};
+
+    /// One `f64`, `null` as NaN.
+    pub fn one<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+    }
+
+    /// Six `f64`s, `null` as NaN.
+    pub fn six<'de, D: Deserializer<'de>>(d: D) -> Result<[f64; 6], D::Error> {
+        Ok(<[Option<f64>; 6]>::deserialize(d)?.map(|v| v.unwrap_or(f64::NAN)))
+    }
+
+    /// Optional six `f64`s, `null` entries as NaN.
+    pub fn opt_six<'de, D: Deserializer<'de>>(d: D) -> Result<Option<[f64; 6]>, D::Error> {
+        Ok(Option::<[Option<f64>; 6]>::deserialize(d)?.map(|a| a.map(|v| v.unwrap_or(f64::NAN))))
+    }
+
+    /// Rows of `f64`s, `null` entries as NaN.
+    pub fn rows<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<Vec<f64>>, D::Error> {
+        Ok(Vec::<Vec<Option<f64>>>::deserialize(d)?
+            .into_iter()
+            .map(|r| r.into_iter().map(|v| v.unwrap_or(f64::NAN)).collect())
+            .collect())
+    }
+}
+
 /// Schema name of each audit/supervisor payload, and the name Foxglove recognises for the
 /// well-known types.
 pub trait Payload: Serialize + for<'de> Deserialize<'de> + JsonSchema {
@@ -215,6 +245,8 @@ pub enum TickOutcome {
     /// A verified command went to the driver.
     Command {
         /// TCP pose target: x, y, z (m), rotation vector (rad), base frame.
+        #[serde(deserialize_with = "lenient_f64::six")]
+        #[schemars(with = "[Option<f64>; 6]")]
         target_pose: [f64; 6],
     },
     /// A fallback went to the driver instead.
@@ -224,6 +256,8 @@ pub enum TickOutcome {
         /// Why (infeasible, solver failure, timeout, verifier rejection, ...).
         reason: String,
         /// TCP pose target of the fallback, where it moves.
+        #[serde(default, deserialize_with = "lenient_f64::opt_six")]
+        #[schemars(with = "Option<[Option<f64>; 6]>")]
         target_pose: Option<[f64; 6]>,
     },
 }
@@ -232,10 +266,14 @@ pub enum TickOutcome {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct TickMeasurements {
     /// Contact force along the probe axis, N.
+    #[serde(deserialize_with = "lenient_f64::one")]
+    #[schemars(with = "Option<f64>")]
     pub force_n: f64,
     /// Distance from the probe face to the registered body surface, m (negative: indentation).
     pub surface_distance_m: Option<f64>,
     /// Tilt of the probe axis from its reference axis, rad.
+    #[serde(deserialize_with = "lenient_f64::one")]
+    #[schemars(with = "Option<f64>")]
     pub tilt_rad: f64,
 }
 
@@ -278,6 +316,8 @@ pub struct ChunkRecord {
     /// SHA-256 (hex) of each observation input, by name (`side_camera`, `state`, ...).
     pub observation_digests: BTreeMap<String, String>,
     /// The policy's raw actions, one row per step.
+    #[serde(deserialize_with = "lenient_f64::rows")]
+    #[schemars(with = "Vec<Vec<Option<f64>>>")]
     pub raw_actions: Vec<Vec<f64>>,
     /// The chunk QP's input as JSON.
     pub request: serde_json::Value,
@@ -350,12 +390,20 @@ pub struct RobotStateRecord {
     /// Robot time, ns.
     pub robot_time_ns: u64,
     /// Joint positions, rad.
+    #[serde(deserialize_with = "lenient_f64::six")]
+    #[schemars(with = "[Option<f64>; 6]")]
     pub q_rad: [f64; 6],
     /// Joint velocities, rad/s.
+    #[serde(deserialize_with = "lenient_f64::six")]
+    #[schemars(with = "[Option<f64>; 6]")]
     pub qd_rad_s: [f64; 6],
     /// TCP pose: x, y, z (m), rotation vector (rad), base frame.
+    #[serde(deserialize_with = "lenient_f64::six")]
+    #[schemars(with = "[Option<f64>; 6]")]
     pub tcp_pose: [f64; 6],
     /// TCP force (N) and torque (N·m), base frame.
+    #[serde(deserialize_with = "lenient_f64::six")]
+    #[schemars(with = "[Option<f64>; 6]")]
     pub tcp_wrench: [f64; 6],
     /// UR robot mode.
     pub robot_mode: i32,
@@ -397,10 +445,16 @@ impl Time {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct Vector3 {
     /// x.
+    #[serde(deserialize_with = "lenient_f64::one")]
+    #[schemars(with = "Option<f64>")]
     pub x: f64,
     /// y.
+    #[serde(deserialize_with = "lenient_f64::one")]
+    #[schemars(with = "Option<f64>")]
     pub y: f64,
     /// z.
+    #[serde(deserialize_with = "lenient_f64::one")]
+    #[schemars(with = "Option<f64>")]
     pub z: f64,
 }
 
@@ -408,12 +462,20 @@ pub struct Vector3 {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct Quaternion {
     /// x.
+    #[serde(deserialize_with = "lenient_f64::one")]
+    #[schemars(with = "Option<f64>")]
     pub x: f64,
     /// y.
+    #[serde(deserialize_with = "lenient_f64::one")]
+    #[schemars(with = "Option<f64>")]
     pub y: f64,
     /// z.
+    #[serde(deserialize_with = "lenient_f64::one")]
+    #[schemars(with = "Option<f64>")]
     pub z: f64,
     /// w.
+    #[serde(deserialize_with = "lenient_f64::one")]
+    #[schemars(with = "Option<f64>")]
     pub w: f64,
 }
 

@@ -649,3 +649,44 @@ fn keygen_keys_sign_sessions_that_verify_pinned() {
         VerifyStatus::Failed
     );
 }
+
+#[test]
+fn non_finite_values_are_logged_and_still_verify() {
+    // A policy that returns NaN, a force sensor that reports infinity: exactly what an audit log
+    // must record without becoming unverifiable.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("nan.mcap");
+    let w = SessionWriter::create(
+        &path,
+        SessionInfo::new("n", "p"),
+        session_key(),
+        WriterOptions::default(),
+    )
+    .unwrap();
+    let mut chunk = synthetic::chunk_record(0, 0);
+    chunk.raw_actions[3] = vec![f64::NAN, f64::INFINITY, 0.0, 0.0, 0.0, f64::NEG_INFINITY];
+    chunk.accepted = false;
+    w.log(chunk).unwrap();
+    let mut tick = synthetic::tick_record(0);
+    tick.measured.force_n = f64::INFINITY;
+    tick.measured.tilt_rad = f64::NAN;
+    w.log(tick).unwrap();
+    let mut state = synthetic::robot_state(1_000);
+    state.tcp_wrench[2] = f64::NAN;
+    w.log(state).unwrap();
+    w.finish("end", 2_000).unwrap();
+    let r = check(&path);
+    assert_eq!(r.status, VerifyStatus::Verified, "{:#?}", r.problems);
+    let (c, _) = read_all(&path);
+    let m = c
+        .messages
+        .iter()
+        .find(|m| m.topic == topics::CHUNK)
+        .unwrap();
+    let back: Envelope<ChunkRecord> = serde_json::from_slice(&m.data).unwrap();
+    assert!(back.body.raw_actions[3][0].is_nan() && back.body.raw_actions[3][1].is_nan());
+    assert_eq!(back.body.raw_actions[3][2], 0.0);
+    let s = summarise(&path).unwrap();
+    assert_eq!(s.max_force_n, None);
+    assert_eq!(s.chunks_rejected, 1);
+}
