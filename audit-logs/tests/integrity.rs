@@ -690,3 +690,36 @@ fn non_finite_values_are_logged_and_still_verify() {
     assert_eq!(s.max_force_n, None);
     assert_eq!(s.chunks_rejected, 1);
 }
+
+#[test]
+fn many_threads_log_into_one_chain() {
+    fn send_sync<T: Send + Sync>(_: &T) {}
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("threads.mcap");
+    let w = SessionWriter::create(
+        &path,
+        SessionInfo::new("t", "p"),
+        session_key(),
+        WriterOptions::default(),
+    )
+    .unwrap();
+    send_sync(&w);
+    std::thread::scope(|s| {
+        for k in 0..4u64 {
+            let w = &w;
+            s.spawn(move || {
+                for i in 0..500u64 {
+                    w.log_wait(synthetic::robot_state(k * 1_000 + i * 2_000_000))
+                        .unwrap();
+                }
+            });
+        }
+    });
+    w.finish("end", 1_000_000_000).unwrap();
+    let r = check_pinned(&path);
+    assert_eq!(r.status, VerifyStatus::Verified, "{:#?}", r.problems);
+    assert_eq!(
+        summarise(&path).unwrap().records_per_topic[topics::ROBOT_STATE],
+        2000
+    );
+}
