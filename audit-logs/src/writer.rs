@@ -48,6 +48,9 @@ pub struct WriterOptions {
     pub compression: ChunkCompression,
     /// Target uncompressed chunk size, bytes.
     pub chunk_size: u64,
+    /// Refuse to grow the file past this many bytes (a guard against filling the disk): the
+    /// writer then fails like on a disk error, and every later `log` call returns an error.
+    pub max_file_bytes: Option<u64>,
 }
 
 impl Default for WriterOptions {
@@ -59,6 +62,7 @@ impl Default for WriterOptions {
             checkpoint_interval_ns: 1_000_000_000,
             compression: ChunkCompression::Lz4,
             chunk_size: 1 << 20,
+            max_file_bytes: None,
         }
     }
 }
@@ -370,6 +374,7 @@ impl SessionWriter {
         let sink = SyncingFile {
             inner: BufWriter::with_capacity(1 << 20, file),
             pos: 0,
+            limit: options.max_file_bytes.unwrap_or(u64::MAX),
         };
         let mut state = WriterState::new(sink, info, key, &options)?;
         let (tx, rx) = mpsc::sync_channel(options.queue_records.max(1));
@@ -562,10 +567,20 @@ impl Drop for SessionWriter {
 struct SyncingFile {
     inner: BufWriter<File>,
     pos: u64,
+    limit: u64,
 }
 
 impl Write for SyncingFile {
     fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        if self.pos.saturating_add(buf.len() as u64) > self.limit {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::StorageFull,
+                format!(
+                    "session file would exceed its limit of {} bytes",
+                    self.limit
+                ),
+            ));
+        }
         let n = self.inner.write(buf)?;
         self.pos += n as u64;
         Ok(n)
@@ -603,7 +618,11 @@ struct WriterState {
 }
 
 fn mcap_err(e: mcap::McapError) -> AuditError {
-    AuditError::Writer(e.to_string())
+    match e {
+        // The I/O error itself says what went wrong (disk full, file limit, ...).
+        mcap::McapError::Io(io) => AuditError::Writer(format!("writing the session file: {io}")),
+        other => AuditError::Writer(other.to_string()),
+    }
 }
 
 fn json_body<T: Serialize>(value: &T) -> Result<Vec<u8>, AuditError> {

@@ -723,3 +723,47 @@ fn many_threads_log_into_one_chain() {
         2000
     );
 }
+
+#[test]
+fn a_write_failure_mid_session_fails_every_later_call_and_keeps_the_prefix() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("full.mcap");
+    let opts = WriterOptions {
+        max_file_bytes: Some(200_000),
+        flush_interval: std::time::Duration::from_millis(20),
+        chunk_size: 8 << 10,
+        ..WriterOptions::default()
+    };
+    let w = SessionWriter::create(&path, SessionInfo::new("f", "p"), session_key(), opts).unwrap();
+    let script = Script::small(u64::MAX);
+    let mut failure = None;
+    for tick in 0..100_000u64 {
+        if let Err(e) = synthetic::log_tick(&w, &script, tick) {
+            failure = Some(e);
+            break;
+        }
+    }
+    let failure = failure.expect("the writer never failed");
+    assert!(
+        matches!(failure, LogError::WriterFailed(ref m) if m.contains("limit")),
+        "{failure}"
+    );
+    assert!(matches!(w.health(), Err(LogError::WriterFailed(_))));
+    assert!(matches!(
+        w.log(synthetic::tick_record(0)),
+        Err(LogError::WriterFailed(_))
+    ));
+    let synced = w.synced_records();
+    assert!(w.finish("end", 0).is_err());
+    assert!(std::fs::metadata(&path).unwrap().len() <= 200_000);
+    let out = dir.path().join("rec.mcap");
+    let rep = recover(&path, &out).unwrap();
+    assert!(
+        rep.records_kept >= synced,
+        "{} < {synced}",
+        rep.records_kept
+    );
+    let r = check_pinned(&out);
+    assert_eq!(r.status, VerifyStatus::Incomplete, "{:#?}", r.problems);
+    assert!(r.problems.is_empty());
+}
