@@ -29,9 +29,13 @@ fn down_chunk(start: [f64; 3], dz: f64) -> Vec<Pose> {
         .collect()
 }
 
-fn raw_solve(qp: &ExportedQp, settings: &clarabel::solver::DefaultSettings<f64>) -> f64 {
-    let mut solver =
-        DefaultSolver::new(&qp.p, &qp.q, &qp.a, &qp.b, &qp.cones, settings.clone()).expect("setup");
+/// A Clarabel solver set up once on the exported problem; each `solve()` starts from
+/// Clarabel's default point, so repeated solves time the raw solve alone.
+fn raw_solver(qp: &ExportedQp, settings: &clarabel::solver::DefaultSettings<f64>) -> DefaultSolver<f64> {
+    DefaultSolver::new(&qp.p, &qp.q, &qp.a, &qp.b, &qp.cones, settings.clone()).expect("setup")
+}
+
+fn raw_solve(solver: &mut DefaultSolver<f64>) -> f64 {
     solver.solve();
     solver.solution.x[0]
 }
@@ -57,15 +61,17 @@ fn benches(c: &mut Criterion) {
     let unsafe_step = [0.002, 0.0, -0.001, 0.0, 0.0, 0.02];
     let safe_step = [0.0001, 0.0, -0.0001, 0.0, 0.0, 0.001];
     let (tick_qp, tick_settings) = filter.tick_qp(&state, &unsafe_step).unwrap();
+    let mut tick_raw = raw_solver(&tick_qp, &tick_settings);
     let chunk_state = common::probe_at([0.0, 0.0, common::SKIN_Z + 0.01]);
     let chunk = down_chunk([0.0, 0.0, common::SKIN_Z + 0.01], -0.002);
     let (chunk_qp, chunk_settings) = filter.chunk_qp(&chunk_state, &chunk).unwrap();
+    let mut chunk_raw = raw_solver(&chunk_qp, &chunk_settings);
 
     c.bench_function("tick filter (solve)", |b| {
         b.iter(|| black_box(filter.tick(&state, &unsafe_step)))
     });
-    c.bench_function("tick raw clarabel", |b| {
-        b.iter(|| black_box(raw_solve(&tick_qp, &tick_settings)))
+    c.bench_function("tick raw clarabel solve", |b| {
+        b.iter(|| black_box(raw_solve(&mut tick_raw)))
     });
     c.bench_function("tick filter (nominal already safe)", |b| {
         b.iter(|| black_box(filter.tick(&state, &safe_step)))
@@ -78,8 +84,8 @@ fn benches(c: &mut Criterion) {
     group.bench_function("chunk filter (50 steps)", |b| {
         b.iter(|| black_box(filter.chunk(&chunk_state, &chunk)))
     });
-    group.bench_function("chunk raw clarabel", |b| {
-        b.iter(|| black_box(raw_solve(&chunk_qp, &chunk_settings)))
+    group.bench_function("chunk raw clarabel solve", |b| {
+        b.iter(|| black_box(raw_solve(&mut chunk_raw)))
     });
     group.finish();
 
@@ -87,7 +93,7 @@ fn benches(c: &mut Criterion) {
         black_box(filter.tick(&state, &unsafe_step));
     });
     let (raw_med, raw_p99) = percentiles(2000, || {
-        black_box(raw_solve(&tick_qp, &tick_settings));
+        black_box(raw_solve(&mut tick_raw));
     });
     let (verify_med, verify_p99) = percentiles(2000, || {
         black_box(check_step(&state, &limits, &Step::from_array(safe_step)).ok());
@@ -96,12 +102,12 @@ fn benches(c: &mut Criterion) {
         black_box(filter.chunk(&chunk_state, &chunk));
     });
     let (chunk_raw_med, chunk_raw_p99) = percentiles(200, || {
-        black_box(raw_solve(&chunk_qp, &chunk_settings));
+        black_box(raw_solve(&mut chunk_raw));
     });
     println!("\nsummary (microseconds)         median        p99");
     println!("tick filter (solve)        {tick_med:10.1} {tick_p99:10.1}");
     println!(
-        "tick raw clarabel          {raw_med:10.1} {raw_p99:10.1}   overhead ratio {:.2}",
+        "tick raw clarabel solve          {raw_med:10.1} {raw_p99:10.1}   overhead ratio {:.2}",
         tick_med / raw_med
     );
     println!("verifier alone             {verify_med:10.1} {verify_p99:10.1}");

@@ -23,6 +23,9 @@ enum Command {
     /// The safety filter as a command-line tool.
     #[command(subcommand)]
     Safety(commands::safety::SafetyCommand),
+    /// The virtual patient: render its images.
+    #[command(subcommand)]
+    Sim(commands::sim::SimCommand),
     /// Audit logs: verify, replay, recover, summary, keygen.
     #[command(subcommand)]
     Audit(commands::audit::AuditCommand),
@@ -37,6 +40,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Demo(args) => commands::demo::run(&args),
         Command::Safety(command) => commands::safety::run(command),
+        Command::Sim(command) => commands::sim::run(command).map(|()| ExitCode::SUCCESS),
         Command::Audit(command) => commands::audit::run(command),
     };
     match result {

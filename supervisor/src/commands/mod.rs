@@ -3,3 +3,4 @@
 pub mod audit;
 pub mod demo;
 pub mod safety;
+pub mod sim;
