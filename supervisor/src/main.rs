@@ -30,6 +30,9 @@ enum Command {
     Sim(commands::sim::SimCommand),
     /// The UR7e digital twin.
     Twin(commands::twin::TwinArgs),
+    /// Audit logs: verify, replay, recover, summary, keygen.
+    #[command(subcommand)]
+    Audit(commands::audit::AuditCommand),
 }
 
 fn main() -> ExitCode {
@@ -46,6 +49,7 @@ fn main() -> ExitCode {
         Command::Policy(args) => commands::policy::run(args).map(|()| ExitCode::SUCCESS),
         Command::Sim(command) => commands::sim::run(command).map(|()| ExitCode::SUCCESS),
         Command::Twin(args) => commands::twin::run(args),
+        Command::Audit(command) => commands::audit::run(command),
     };
     match result {
         Ok(code) => code,

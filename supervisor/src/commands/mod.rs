@@ -1,5 +1,6 @@
 //! One module per `usvla` subcommand.
 
+pub mod audit;
 pub mod demo;
 pub mod policy;
 pub mod safety;
