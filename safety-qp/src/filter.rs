@@ -192,18 +192,7 @@ impl SafetyFilter {
     ) -> Option<(ExportedQp, DefaultSettings<f64>)> {
         let situation = Situation::read(state, &self.limits).ok()?;
         let step = nominal_step(nominal).ok()?;
-        let references = [Reference {
-            rotation: situation.commanded.rotation,
-            from_start: Vector3::zeros(),
-            step: Vector3::zeros(),
-        }];
-        let target = Target {
-            position_mm: step.dp() * MM,
-            rotation_mrad: step.dphi() * MM,
-        };
-        let problem = self
-            .builder(state, &situation, &references)
-            .build(&[target]);
+        let (problem, _) = self.tick_problem(state, &situation, &step);
         Some((problem.export(), self.tick_solver.settings()?))
     }
 
@@ -215,9 +204,42 @@ impl SafetyFilter {
     ) -> Option<(ExportedQp, DefaultSettings<f64>)> {
         let situation = Situation::read(state, &self.limits).ok()?;
         check_chunk(nominal, &situation).ok()?;
-        let (references, targets) = chunk_references(&situation, nominal);
-        let problem = self.builder(state, &situation, &references).build(&targets);
+        let (problem, _, _) = self.chunk_problem(state, &situation, nominal);
         Some((problem.export(), self.chunk_solver.settings()?))
+    }
+
+    /// The one-step QP for a nominal step and that step as QP variables. The reference
+    /// orientation is the commanded one, so `δ_1` is exactly the step's rotation vector.
+    fn tick_problem(
+        &self,
+        state: &FilterState,
+        situation: &Situation,
+        step: &Step,
+    ) -> (ConicProblem, Vec<f64>) {
+        let references = [Reference {
+            rotation: situation.commanded.rotation,
+            from_start: Vector3::zeros(),
+            step: Vector3::zeros(),
+        }];
+        let target = Target {
+            position_mm: step.dp() * MM,
+            rotation_mrad: step.dphi() * MM,
+        };
+        let problem = self.builder(state, situation, &references).build(&[target]);
+        (problem, stack(&[target]))
+    }
+
+    /// The chunk QP for a checked chunk, its reference orientations and the nominal as QP
+    /// variables.
+    fn chunk_problem(
+        &self,
+        state: &FilterState,
+        situation: &Situation,
+        nominal: &[Pose],
+    ) -> (ConicProblem, Vec<Reference>, Vec<f64>) {
+        let (references, targets) = chunk_references(situation, nominal);
+        let problem = self.builder(state, situation, &references).build(&targets);
+        (problem, references, stack(&targets))
     }
 
     /// Runs the tick QP; returns the filtered step if the solver gave a usable one.
@@ -228,18 +250,7 @@ impl SafetyFilter {
         step: &Step,
         decision: &mut Decision,
     ) -> Option<Step> {
-        let references = [Reference {
-            rotation: situation.commanded.rotation,
-            from_start: Vector3::zeros(),
-            step: Vector3::zeros(),
-        }];
-        let target = Target {
-            position_mm: step.dp() * MM,
-            rotation_mrad: step.dphi() * MM,
-        };
-        let builder = self.builder(state, situation, &references);
-        let problem = builder.build(&[target]);
-        let nominal_x = stack(&[target]);
+        let (problem, nominal_x) = self.tick_problem(state, situation, step);
         let (report, x) = solve_or_pass(&mut self.tick_solver, &problem, nominal_x);
         decision.solver = report;
         if !decision.solver.status.usable() {
@@ -324,10 +335,8 @@ impl SafetyFilter {
             decision.nominal_rejected = Some(reason);
             return decision;
         }
-        let (references, targets) = chunk_references(&situation, nominal);
-        let builder = self.builder(state, &situation, &references);
-        let problem = builder.build(&targets);
-        let (report, x) = solve_or_pass(&mut self.chunk_solver, &problem, stack(&targets));
+        let (problem, references, nominal_x) = self.chunk_problem(state, &situation, nominal);
+        let (report, x) = solve_or_pass(&mut self.chunk_solver, &problem, nominal_x);
         decision.solver = report;
         if !decision.solver.status.usable() {
             return decision;
