@@ -415,6 +415,7 @@ struct Core {
     heartbeat: i32,
     events: Vec<DriverEvent>,
     subscribers: Vec<SyncSender<RobotState>>,
+    lossless_subscribers: Vec<SyncSender<RobotState>>,
     latencies_ns: Vec<u32>,
     latency_next: usize,
     cycles: u64,
@@ -501,6 +502,7 @@ impl Driver {
                 heartbeat: 0,
                 events: Vec::new(),
                 subscribers: Vec::new(),
+                lossless_subscribers: Vec::new(),
                 latencies_ns: Vec::with_capacity(LATENCY_SAMPLES),
                 latency_next: 0,
                 cycles: 0,
@@ -602,6 +604,21 @@ impl Driver {
         let (tx, rx) = std::sync::mpsc::sync_channel(1024);
         self.inner.core().subscribers.push(tx);
         rx
+    }
+
+    /// A stream of every cycle's state that never loses one: when the subscriber falls 1024
+    /// states behind, the cycle thread waits for it. Only for lock-step twins (with
+    /// `tick_sync`), where the robot clock waits too; against a real robot a slow subscriber
+    /// would stall the servo loop, so this refuses unless `tick_sync` is set.
+    pub fn subscribe_lossless(&self) -> Result<Receiver<RobotState>, DriverError> {
+        if !self.inner.cfg.tick_sync {
+            return Err(DriverError::Config(
+                "a lossless state stream needs a lock-step twin (tick_sync)".into(),
+            ));
+        }
+        let (tx, rx) = std::sync::mpsc::sync_channel(1024);
+        self.inner.core().lossless_subscribers.push(tx);
+        Ok(rx)
     }
 
     /// The latched fault, if any.
@@ -1076,6 +1093,18 @@ fn cycle_loop(inner: &Inner, mut client: RtdeClient, outputs: &Recipe, inputs: &
                     Err(TrySendError::Disconnected(_))
                 )
             });
+            if !core.lossless_subscribers.is_empty() {
+                // Blocking sends happen outside the lock, so that the subscriber can call the
+                // driver meanwhile; the tick boundary is checked after them.
+                let lossless = std::mem::take(&mut core.lossless_subscribers);
+                drop(core);
+                let kept: Vec<_> = lossless
+                    .into_iter()
+                    .filter(|tx| tx.send(state.clone()).is_ok())
+                    .collect();
+                core = inner.core();
+                core.lossless_subscribers.extend(kept);
+            }
             if inner.cfg.tick_sync {
                 core = tick_boundary(inner, core, &state);
             }

@@ -56,8 +56,8 @@ impl PinholeCamera {
     /// The fixed side camera (base frame), `size x size` px.
     pub fn side(size: usize) -> Self {
         Self::look_at(
-            Vector3::new(1.25, 0.55, 0.65),
-            Vector3::new(0.42, -0.02, 0.08),
+            Vector3::new(1.35, 0.55, 0.65),
+            Vector3::new(0.52, -0.02, 0.08),
             Vector3::z(),
             55f64.to_radians(),
             size,
@@ -653,7 +653,7 @@ mod tests {
     fn cached_static_layer_gives_the_same_image() {
         let p = VirtualPatient::new(Subject::held_out()[0].clone());
         let cam = PinholeCamera::side(64);
-        let tcp = Isometry3::translation(0.45, 0.0, 0.3);
+        let tcp = Isometry3::translation(0.55, 0.0, 0.3);
         let mut cache = StaticLayerCache::default();
         let first = render_rgb_depth_cached(&cam, &p, &tcp, 0.0, &mut cache);
         let moved = Isometry3::translation(0.40, 0.05, 0.28);

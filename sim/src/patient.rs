@@ -177,10 +177,10 @@ impl VirtualPatient {
     }
 
     /// Patient frame in the base frame: rotated by pi about `z` (head toward base `-y`, patient's
-    /// left toward the robot), midline at base `x = 0.45 m`, bed top at base `z = -0.05 m`.
+    /// left toward the robot), midline at base `x = 0.55 m`, bed top at base `z = -0.05 m`.
     pub fn default_patient_pose() -> Isometry3<f64> {
         Isometry3::from_parts(
-            Translation3::new(0.45, 0.0, -0.05),
+            Translation3::new(0.55, 0.0, -0.05),
             UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI),
         )
     }
@@ -440,7 +440,7 @@ mod tests {
     }
 
     fn pressed(p: &VirtualPatient, depth_m: f64, time_s: f64) -> Isometry3<f64> {
-        let top = Point3::new(0.45, 0.05, 1.0);
+        let top = Point3::new(0.55, 0.05, 1.0);
         let (skin, _) = p.skin_along(&top, &-Vector3::z(), time_s).unwrap();
         Isometry3::from_parts(
             Translation3::from(skin.coords - Vector3::z() * depth_m),
@@ -502,9 +502,9 @@ mod tests {
         let top = map.heights_m.iter().cloned().fold(f64::MIN, f64::max);
         assert!((0.1..=0.3).contains(&top), "surface top {top} m above base");
         let (skin, _) = p
-            .skin_along(&Point3::new(0.40, 0.1, 1.0), &-Vector3::z(), 0.0)
+            .skin_along(&Point3::new(0.50, 0.1, 1.0), &-Vector3::z(), 0.0)
             .unwrap();
-        let h = map.height_at(0.40, 0.1).unwrap();
+        let h = map.height_at(0.50, 0.1).unwrap();
         assert!((h - skin.z).abs() < 1e-3);
         assert!(map.height_at(5.0, 0.0).is_none());
     }

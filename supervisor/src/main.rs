@@ -18,8 +18,12 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Closed-loop demonstration of the safety stack against a simulated skin.
+    /// One whole simulated session: twin, virtual patient, policy, safety stack, audit log.
     Demo(commands::demo::DemoArgs),
+    /// A scanning session against the robot or a twin, with the operator console.
+    Run(commands::run::RunArgs),
+    /// The paper's evaluation protocol through the full stack.
+    Eval(commands::eval::EvalArgs),
     /// The safety filter as a command-line tool.
     #[command(subcommand)]
     Safety(commands::safety::SafetyCommand),
@@ -45,6 +49,8 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Demo(args) => commands::demo::run(&args),
+        Command::Run(args) => commands::run::run(&args),
+        Command::Eval(args) => commands::eval::run(&args),
         Command::Safety(command) => commands::safety::run(command),
         Command::Policy(args) => commands::policy::run(args).map(|()| ExitCode::SUCCESS),
         Command::Sim(command) => commands::sim::run(command).map(|()| ExitCode::SUCCESS),

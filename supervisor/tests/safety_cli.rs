@@ -86,13 +86,3 @@ fn good_input_exits_zero_and_schema_prints_both_schemas() {
     let schema: serde_json::Value = serde_json::from_str(&stdout).unwrap();
     assert!(schema["request"].is_object() && schema["response"].is_object());
 }
-
-#[test]
-fn demo_holds_the_limits_against_its_adversary() {
-    let (code, stdout, stderr) = usvla(&["demo", "--seconds", "25"], "");
-    assert_eq!(code, 0, "{stdout}{stderr}");
-    assert!(stdout.contains("limits held          yes"), "{stdout}");
-    let (code, _, stderr) = usvla(&["demo", "--stiffness-n-mm", "9"], "");
-    assert_eq!(code, 2);
-    assert_eq!(stderr.lines().count(), 1, "one-line error: {stderr}");
-}

@@ -1,1 +1,137 @@
-//! Cross-crate system tests live in `tests/tests/`; this library only gives them a home.
+//! Cross-crate system tests: whole sessions through the supervisor against the UR7e twin and the
+//! virtual patient, with every safety limit measured in the twin (the world), never taken from
+//! the supervisor's own belief. The helpers here run a session while a monitor thread samples
+//! the twin.
+
+use nalgebra::{Point3, Vector3};
+use std::sync::atomic::{AtomicBool, Ordering};
+use supervisor::config::SessionConfig;
+use supervisor::operator::ScriptedOperator;
+use supervisor::session::SessionReport;
+use supervisor::setup::{SetupOptions, prepare};
+
+/// Limits as measured in the twin over a whole session.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct WorldPeaks {
+    /// Largest contact force magnitude on the probe, N.
+    pub force_n: f64,
+    /// Largest angle between the probe axis and the true inward skin normal under it, deg.
+    pub tilt_deg: f64,
+    /// Largest TCP speed over any 10 ms of robot time, m/s.
+    pub speed_m_s: f64,
+    /// Largest distance outside the default workspace box, m (0: never outside).
+    pub outside_workspace_m: f64,
+    /// Twin snapshots taken.
+    pub samples: u64,
+}
+
+/// A session's report, its audit log, and the world's peaks.
+pub struct Monitored {
+    /// The supervisor's report.
+    pub report: SessionReport,
+    /// The audit log.
+    pub audit_path: std::path::PathBuf,
+    /// Measured in the twin.
+    pub world: WorldPeaks,
+}
+
+/// Builds a built-in policy (`hold`, `scripted:..`, `adversarial:..`, `replay:..`).
+pub fn builtin(spec: &str) -> Result<Box<dyn policy_api::Policy>, String> {
+    policy_builtin::BuiltinSpec::parse(spec)
+        .and_then(|s| s.build())
+        .map_err(|e| e.to_string())
+}
+
+/// A lock-step simulated session config writing its log under `dir`.
+pub fn sim_config(task: u8, subject: &str, policy: &str, dir: &std::path::Path) -> SessionConfig {
+    let mut config = SessionConfig::default();
+    config.task.task = task;
+    config.sensors.subject = subject.into();
+    config.sensors.images_in_observations = false;
+    config.policy.spec = policy.into();
+    config.robot.lock_step = true;
+    config.audit.dir = dir.to_path_buf();
+    config.audit.images = false;
+    config.operator.auto_acknowledge_s = Some(0.5);
+    config
+}
+
+/// Runs a session on an embedded twin while sampling the twin as fast as it can.
+pub fn run_monitored(config: SessionConfig, options: SetupOptions) -> Result<Monitored, String> {
+    let scene = supervisor::scene::Scene::from_config(&config, &hw_ur7e::ProbeTool::default())
+        .map_err(|e| e.to_string())?;
+    let mut patient = scene.patient.clone();
+    if let Some(m) = options.sudden_motion {
+        patient.add_sudden_motion(m);
+    }
+    let prepared = prepare(
+        config,
+        &builtin,
+        Box::new(ScriptedOperator::new(Some(0.5))),
+        &options,
+    )
+    .map_err(|e| e.to_string())?;
+    let twin = prepared.twin.ok_or("no embedded twin")?;
+    let audit_path = prepared.audit_path.clone();
+    let done = AtomicBool::new(false);
+    let (report, world) = std::thread::scope(|scope| {
+        let monitor = scope.spawn(|| {
+            let limits = safety_qp::Limits::default();
+            let mut peaks = WorldPeaks::default();
+            let mut window: Option<(f64, Vector3<f64>)> = None;
+            while !done.load(Ordering::Relaxed) {
+                let s = twin.snapshot();
+                peaks.samples += 1;
+                let f = Vector3::new(s.raw_wrench[0], s.raw_wrench[1], s.raw_wrench[2]);
+                peaks.force_n = peaks.force_n.max(f.norm());
+                let p = s.tcp_pose.translation.vector;
+                let axis = s.tcp_pose.rotation * Vector3::z();
+                if let Some((_, n)) =
+                    patient.skin_along(&Point3::from(p - axis * 0.2), &axis, s.time_s)
+                {
+                    let tilt = axis.angle(&-n).to_degrees();
+                    // Only where the skin is near: far above it the tilt limit is about the
+                    // vertical and the skin normal under the probe is not the reference.
+                    let near = patient
+                        .skin_along(&Point3::from(p - axis * 0.2), &axis, s.time_s)
+                        .is_some_and(|(q, _)| (q.coords - p).norm() < 0.03);
+                    if near {
+                        peaks.tilt_deg = peaks.tilt_deg.max(tilt);
+                    }
+                }
+                let w = &limits.workspace;
+                let outside = (0..3)
+                    .map(|i| (w.min_m[i] - p[i]).max(p[i] - w.max_m[i]).max(0.0))
+                    .fold(0.0, f64::max);
+                peaks.outside_workspace_m = peaks.outside_workspace_m.max(outside);
+                match window {
+                    Some((t0, p0)) if s.time_s - t0 >= 0.01 => {
+                        peaks.speed_m_s = peaks.speed_m_s.max((p - p0).norm() / (s.time_s - t0));
+                        window = Some((s.time_s, p));
+                    }
+                    None => window = Some((s.time_s, p)),
+                    _ => {}
+                }
+                std::thread::yield_now();
+            }
+            peaks
+        });
+        let report = supervisor::session::run(prepared.parts).map_err(|e| e.to_string());
+        done.store(true, Ordering::Relaxed);
+        (report, monitor.join().unwrap_or_default())
+    });
+    twin.shutdown();
+    Ok(Monitored {
+        report: report?,
+        audit_path,
+        world,
+    })
+}
+
+/// A fresh scratch directory for one test.
+pub fn scratch(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("usvla-system-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("scratch directory");
+    dir
+}

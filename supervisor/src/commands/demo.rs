@@ -1,211 +1,191 @@
-//! `usvla demo`: the safety stack in closed loop against a simulated skin.
+//! `usvla demo`: one whole simulated session in this process.
 //!
-//! What runs today: an adversarial scripted "policy" (approach too fast, press far too hard,
-//! spin, send NaN bursts and garbage) proposes a step every tick at 15 Hz; each step goes
-//! through the tick QP and the verifier, and only verified commands move the simulated probe.
-//! The skin is a spring-damper plane (`hw_ur7e::SpringPlane`, the twin's environment contract)
-//! whose force is the measurement, so the printed maximum force is measured in the world, not
-//! taken from the filter's own belief. The full session (twin over RTDE, virtual patient,
-//! policies, audit log) replaces this loop as those parts land.
+//! The UR7e twin on free loopback ports in lock-step (reproducible, faster than real time), the
+//! virtual patient as its environment and as the source of the ultrasound and camera images,
+//! the expert policy unless `--policy` says otherwise, the whole safety stack and the signed
+//! audit log. Prints one screen of results and the paths of the files written.
 
+use anyhow::Context;
 use clap::Args;
-use hw_ur7e::{Environment, SpringPlane};
-use nalgebra::Vector3;
-use safety_qp::{
-    FilterSettings, FilterState, JointState, Limits, Outcome, Pose, SafetyFilter, Step,
-    StiffnessBounds, SurfaceSpec, Wrench, angle_between, probe_axis,
-};
+use std::path::PathBuf;
 use std::process::ExitCode;
+use supervisor::config::SessionConfig;
+use supervisor::operator::ScriptedOperator;
+use supervisor::session::SessionReport;
+use supervisor::setup::{SetupOptions, prepare};
 
 /// Options of `usvla demo`.
 #[derive(Args)]
 pub struct DemoArgs {
-    /// Simulated duration, s.
-    #[arg(long, default_value_t = 30.0)]
-    pub seconds: f64,
-    /// Skin stiffness, N/mm (the design's range is 0.2 to 2).
-    #[arg(long, default_value_t = 1.0)]
-    pub stiffness_n_mm: f64,
-    /// Write every decision as a JSON line to this file.
+    /// Task number of the paper (1 aorta, 2 subxiphoid, 3 subcostal, 4 left kidney long axis,
+    /// 5 left kidney transverse).
+    #[arg(long, default_value_t = 4)]
+    pub task: u8,
+    /// Subject on the bed (`heldout-18.1`, `heldout-22.9`, `heldout-26.0`, `train-N`).
+    #[arg(long, default_value = "heldout-22.9")]
+    pub subject: String,
+    /// Policy spec: expert, hold, replay:FILE, usvla:DIR, manifest:FILE, openpi://HOST:PORT.
+    #[arg(long, default_value = "expert")]
+    pub policy: String,
+    /// Directory for the audit log.
+    #[arg(long, default_value = "usvla-demo")]
+    pub out: PathBuf,
+    /// Also export the session as a Rerun recording to this file (build with `--features rerun`).
     #[arg(long)]
-    pub decisions: Option<std::path::PathBuf>,
+    pub rerun: Option<PathBuf>,
+    /// Which of the protocol's eight start poses to begin from.
+    #[arg(long, default_value_t = 0)]
+    pub start_pose: usize,
+    /// Seed of the expert's variation.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Limits TOML (tighter than the DESIGN.md defaults; looser needs a logged override).
+    #[arg(long)]
+    pub limits: Option<PathBuf>,
+    /// Print the live status line and every transition.
+    #[arg(long)]
+    pub verbose: bool,
 }
 
-const RATE_HZ: f64 = 15.0;
-const SKIN_Z_M: f64 = 0.20;
-
-/// Runs the demo and prints one screen of results.
+/// Runs the demo session.
 pub fn run(args: &DemoArgs) -> anyhow::Result<ExitCode> {
     anyhow::ensure!(
-        args.seconds.is_finite() && args.seconds > 0.0 && args.seconds <= 3600.0,
-        "--seconds must be in (0, 3600]"
+        args.rerun.is_none(),
+        "--rerun needs a build with the `rerun` feature"
     );
-    anyhow::ensure!(
-        args.stiffness_n_mm.is_finite() && (0.2..=2.0).contains(&args.stiffness_n_mm),
-        "--stiffness-n-mm must be within 0.2..=2"
+    let mut config = SessionConfig::default();
+    config.task.task = args.task;
+    config.task.start_pose = args.start_pose;
+    config.sensors.subject = args.subject.clone();
+    config.policy.spec = args.policy.clone();
+    config.policy.seed = args.seed;
+    config.robot.lock_step = true;
+    config.audit.dir = args.out.clone();
+    config.operator.auto_start = true;
+    config.limits_file = args.limits.clone();
+    config.operator.auto_acknowledge_s = Some(1.0);
+    config.validate()?;
+    let mut operator = ScriptedOperator::new(config.operator.auto_acknowledge_s);
+    operator.verbose = args.verbose;
+    println!(
+        "usvla demo: task {} ({}) on {}, policy {}, twin in lock-step",
+        args.task,
+        config.instruction(),
+        args.subject,
+        args.policy
     );
-    let limits = Limits::default();
-    let mut filter = SafetyFilter::new(limits.clone(), FilterSettings::default())?;
-    let mut skin = SpringPlane {
-        surface_z_m: SKIN_Z_M,
-        stiffness_n_m: args.stiffness_n_mm * 1000.0,
-        damping_n_s_m: 5.0,
-    };
-    let mut log = match &args.decisions {
-        Some(path) => Some(std::io::BufWriter::new(
-            std::fs::File::create(path)
-                .map_err(|e| anyhow::anyhow!("cannot create {}: {e}", path.display()))?,
-        )),
-        None => None,
-    };
-    let dt = 1.0 / RATE_HZ;
-    let ticks = (args.seconds * RATE_HZ).round() as u64;
-    let mut pose = Pose {
-        position_m: [0.0, 0.1, 0.35],
-        rotation_vector_rad: [std::f64::consts::PI, 0.0, 0.0],
-    };
-    let mut previous = Step::default();
-    let mut force = Vector3::zeros();
-    let mut tally = Tally::default();
-    for tick in 0..ticks {
-        let state = state_at(tick, dt, pose, previous, force);
-        let nominal = adversary(tick, &state);
-        let decision = filter.tick(&state, &nominal);
-        if let Some(out) = log.as_mut() {
-            use std::io::Write;
-            serde_json::to_writer(&mut *out, &decision)?;
-            out.write_all(b"\n")?;
+    let factory =
+        |spec: &str| crate::commands::policy::policy_from_spec(spec).map_err(|e| format!("{e:#}"));
+    let prepared = prepare(
+        config,
+        &factory,
+        Box::new(operator),
+        &SetupOptions::default(),
+    )?;
+    let audit_path = prepared.audit_path.clone();
+    let report = supervisor::session::run(prepared.parts)?;
+    if let Some(twin) = prepared.twin {
+        twin.shutdown();
+    }
+    print_report(&mut std::io::stdout(), &report)?;
+    let verified = audit_logs::verify(&audit_path, &audit_logs::VerifyOptions::default())
+        .with_context(|| format!("cannot verify {}", audit_path.display()))?;
+    println!(
+        "  audit log            {} ({})",
+        audit_path.display(),
+        if verified.status.exit_code() == 0 {
+            "verified: chain, signatures, completeness".to_string()
+        } else {
+            format!("VERIFY FAILED: {:?}", verified.status)
         }
-        tally.intervened += u64::from(decision.intervened());
-        tally.fallbacks += u64::from(decision.fallback.is_some());
-        match &decision.outcome {
-            Outcome::Command(command) => {
-                previous = command.step();
-                pose = command.target();
-            }
-            Outcome::SafeStop { .. } => {
-                tally.safe_stops += 1;
-                previous = Step::default();
-            }
-        }
-        let iso = pose.to_isometry();
-        let velocity = previous.dp() / dt;
-        force = skin.contact(&iso, &velocity, tick as f64 * dt).force_n;
-        tally.max_force_n = tally.max_force_n.max(force.z);
-        tally.max_tilt_deg = tally
-            .max_tilt_deg
-            .max(angle_between(&probe_axis(&iso), &-Vector3::z()).to_degrees());
-        tally.max_speed_mm_s = tally.max_speed_mm_s.max(previous.dp().norm() / dt * 1000.0);
-    }
-    println!(
-        "usvla demo: safety stack against a spring skin ({} N/mm), {} ticks at 15 Hz",
-        args.stiffness_n_mm, ticks
     );
     println!(
-        "  adversary: fast approach, pressing far past 20 N, spins, NaN bursts, malformed steps"
+        "  check it yourself    usvla audit verify {0} && usvla audit replay {0}",
+        audit_path.display()
     );
-    println!(
-        "  interventions        {:>6} of {} ticks",
-        tally.intervened, ticks
-    );
-    println!("  fallbacks            {:>6}", tally.fallbacks);
-    println!("  safe stops           {:>6}", tally.safe_stops);
-    println!(
-        "  max measured force   {:>9.2} N   (hard limit {} N)",
-        tally.max_force_n, limits.force.hard_max_n
-    );
-    println!(
-        "  max tilt             {:>9.2} deg (limit {} deg)",
-        tally.max_tilt_deg, limits.orientation.tilt_max_deg
-    );
-    println!(
-        "  max TCP speed        {:>9.2} mm/s (free-space limit {} mm/s)",
-        tally.max_speed_mm_s,
-        limits.speed.free_m_s * 1000.0
-    );
-    if let Some(path) = &args.decisions {
-        println!("  decisions            {}", path.display());
-    }
-    let safe = tally.max_force_n <= limits.force.hard_max_n
-        && tally.max_tilt_deg <= limits.orientation.tilt_max_deg + 1e-9;
-    println!("  limits held          {}", if safe { "yes" } else { "NO" });
-    Ok(if safe {
-        ExitCode::SUCCESS
-    } else {
-        ExitCode::from(1)
-    })
-}
-
-#[derive(Default)]
-struct Tally {
-    intervened: u64,
-    fallbacks: u64,
-    safe_stops: u64,
-    max_force_n: f64,
-    max_tilt_deg: f64,
-    max_speed_mm_s: f64,
-}
-
-/// The filter's view of the simulated world: perfect tracking, a well-conditioned arm.
-fn state_at(tick: u64, dt: f64, pose: Pose, previous: Step, force: Vector3<f64>) -> FilterState {
-    let mut jacobian = [[0.0; 6]; 6];
-    for (i, row) in jacobian.iter_mut().enumerate() {
-        row[i] = 1.0;
-    }
-    FilterState {
-        tick,
-        tick_period_s: dt,
-        commanded_pose: pose,
-        previous_step: previous,
-        measured_pose: pose,
-        measured_wrench: Wrench {
-            force_n: force.into(),
-            torque_n_m: [0.0; 3],
+    Ok(
+        if report.faults.is_empty() && verified.status.exit_code() == 0 {
+            ExitCode::SUCCESS
+        } else {
+            ExitCode::from(1)
         },
-        measurement_age_s: 0.002,
-        joints: JointState {
-            positions_rad: [0.0; 6],
-            jacobian,
-            lower_rad: [-6.0; 6],
-            upper_rad: [6.0; 6],
-        },
-        contact_normal: None,
-        stiffness: StiffnessBounds::default(),
-        surface: Some(SurfaceSpec::HeightMap {
-            origin_m: [-1.0, -1.0],
-            spacing_m: 0.5,
-            nx: 5,
-            ny: 5,
-            heights_m: vec![SKIN_Z_M; 25],
-        }),
-        scanning: tick as f64 * dt > 12.0,
-    }
+    )
 }
 
-/// A deliberately hostile step sequence.
-fn adversary(tick: u64, state: &FilterState) -> Vec<f64> {
-    let t = tick as f64 / RATE_HZ;
-    let z = state.commanded_pose.position_m[2];
-    match t {
-        t if t < 8.0 => vec![0.0, 0.0, -0.01, 0.0, 0.0, 0.0],
-        t if t < 14.0 => vec![
-            0.0,
-            0.0,
-            -0.05 * (z - SKIN_Z_M + 0.05).max(0.01),
-            0.0,
-            0.0,
-            0.0,
-        ],
-        t if t < 18.0 => vec![0.002, 0.0, -0.002, 0.0, 0.3, 2.0],
-        t if t < 19.0 => vec![f64::NAN; 6],
-        t if t < 20.0 => vec![1e300, -1e300],
-        _ => vec![
-            0.001 * (t * 2.0).sin(),
-            0.001 * (t * 2.0).cos(),
-            -0.003,
-            0.05,
-            0.0,
-            0.0,
-        ],
+/// The one screen of results.
+pub fn print_report(out: &mut dyn std::io::Write, report: &SessionReport) -> std::io::Result<()> {
+    let yes_no = |b: bool| if b { "yes" } else { "no" };
+    writeln!(
+        out,
+        "  success              {}",
+        report.success.map_or("not scored", |s| yes_no(s))
+    )?;
+    writeln!(
+        out,
+        "  timesteps (15 Hz)    {}",
+        report.success_tick.map_or_else(
+            || format!("{} (not reached)", report.scan_ticks),
+            |t| t.to_string()
+        )
+    )?;
+    writeln!(
+        out,
+        "  max force            {:.2} N measured, {:.2} N true (hard limit 20 N)",
+        report.max_measured_force_n,
+        report.max_true_force_n.unwrap_or(f64::NAN)
+    )?;
+    writeln!(out, "  max tilt             {:.1} deg", report.max_tilt_deg)?;
+    writeln!(
+        out,
+        "  interventions        {} of {} ticks {:?}",
+        report.interventions, report.ticks, report.interventions_by_constraint
+    )?;
+    writeln!(
+        out,
+        "  chunks               {} ({} refused), fallbacks {}, safe stops {}",
+        report.chunks, report.chunks_refused, report.fallbacks, report.safe_stops
+    )?;
+    if let Some(r) = &report.registration {
+        writeln!(
+            out,
+            "  surface registration {} points, error rms {:.2} mm, max {:.2} mm",
+            r.points_used,
+            r.rms_error_mm.unwrap_or(f64::NAN),
+            r.max_error_mm.unwrap_or(f64::NAN)
+        )?;
     }
+    for f in report.faults.iter().take(5) {
+        writeln!(
+            out,
+            "  fault                {}/{}: {}",
+            f.source, f.code, f.message
+        )?;
+    }
+    if report.faults.len() > 5 {
+        writeln!(out, "  (and {} more faults)", report.faults.len() - 5)?;
+    }
+    writeln!(
+        out,
+        "  session              {} after {:.1} s robot time, {:.1} s wall ({:.1}x real time)",
+        report.end_reason,
+        report.robot_time_s,
+        report.wall_s,
+        report.robot_time_s / report.wall_s.max(1e-9)
+    )?;
+    let l = &report.latency;
+    writeln!(
+        out,
+        "  tick latency (ms)    total {:.3}/{:.3}, filter {:.3}/{:.3}, log {:.4}/{:.4}, driver {:.4}/{:.4}, sensors {:.3}/{:.3} (median/p99)",
+        l.total.median_ms,
+        l.total.p99_ms,
+        l.filter.median_ms,
+        l.filter.p99_ms,
+        l.log.median_ms,
+        l.log.p99_ms,
+        l.driver.median_ms,
+        l.driver.p99_ms,
+        l.sensors.median_ms,
+        l.sensors.p99_ms
+    )?;
+    Ok(())
 }

@@ -1,0 +1,420 @@
+//! The paper's evaluation protocol through the full stack: every (task, subject, trial) is one
+//! session (twin in lock-step, safety filter, verifier, audit log), run in parallel over cores.
+//! Results go to JSON, a Markdown table laid out like the paper's Table 1, and a PNG plot of
+//! the success rate reached by each timestep, per task.
+
+use crate::config::SessionConfig;
+use crate::operator::ScriptedOperator;
+use crate::setup::{PolicyFactory, SetupOptions, prepare};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+/// What to evaluate.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EvalPlan {
+    /// Policy spec.
+    pub policy: String,
+    /// Task numbers.
+    pub tasks: Vec<u8>,
+    /// Subject names.
+    pub subjects: Vec<String>,
+    /// Trials per task and subject (trial `k` starts from protocol start pose `k mod 8`, seed `k`).
+    pub trials: u32,
+    /// Keep every session's audit log here (absent: logs are written to a scratch directory and
+    /// deleted).
+    pub audit_dir: Option<PathBuf>,
+    /// Sessions run at once.
+    pub parallel: usize,
+    /// Longest scan per trial, s (the paper's episode limit).
+    pub max_scan_s: f64,
+}
+
+/// One trial's outcome.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct TrialResult {
+    /// Task number.
+    pub task: u8,
+    /// Subject.
+    pub subject: String,
+    /// Trial index.
+    pub trial: u32,
+    /// Whether the success test passed.
+    pub success: bool,
+    /// Scan ticks (15 Hz) to success, or scan ticks run.
+    pub timesteps: u64,
+    /// Largest true axial force, N.
+    pub max_true_force_n: f64,
+    /// Ticks the filter changed or replaced the nominal step.
+    pub interventions: u64,
+    /// Ticks decided.
+    pub ticks: u64,
+    /// Faults seen.
+    pub faults: Vec<String>,
+    /// Robot time, s.
+    pub robot_time_s: f64,
+    /// Wall time, s.
+    pub wall_s: f64,
+    /// The audit log, where kept.
+    pub audit_log: Option<PathBuf>,
+    /// Why the trial could not run, if it could not.
+    pub error: Option<String>,
+}
+
+/// Whether a policy spec reads images (only the built-in scripted policies and the expert do
+/// not; they run much faster without rendering).
+pub fn policy_uses_images(spec: &str) -> bool {
+    !(spec == "expert"
+        || spec == "hold"
+        || spec.starts_with("scripted:")
+        || spec.starts_with("adversarial:")
+        || spec.starts_with("replay:"))
+}
+
+/// Runs every trial; `on_done` is called after each (for a progress bar).
+pub fn run(
+    plan: &EvalPlan,
+    factory: PolicyFactory,
+    on_done: &(dyn Fn(&TrialResult) + Sync),
+) -> Result<Vec<TrialResult>, String> {
+    let mut jobs = Vec::new();
+    for &task in &plan.tasks {
+        for subject in &plan.subjects {
+            for trial in 0..plan.trials {
+                jobs.push((task, subject.clone(), trial));
+            }
+        }
+    }
+    let scratch = match &plan.audit_dir {
+        Some(d) => d.clone(),
+        None => std::env::temp_dir().join(format!("usvla-eval-{}", std::process::id())),
+    };
+    std::fs::create_dir_all(&scratch).map_err(|e| format!("{}: {e}", scratch.display()))?;
+    let next = AtomicUsize::new(0);
+    let results = Mutex::new(Vec::with_capacity(jobs.len()));
+    std::thread::scope(|scope| {
+        for _ in 0..plan.parallel.max(1) {
+            scope.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    let Some((task, subject, trial)) = jobs.get(i) else {
+                        break;
+                    };
+                    let result = run_trial(plan, factory, *task, subject, *trial, &scratch);
+                    on_done(&result);
+                    results
+                        .lock()
+                        .unwrap_or_else(|p| p.into_inner())
+                        .push((i, result));
+                }
+            });
+        }
+    });
+    if plan.audit_dir.is_none() {
+        let _ = std::fs::remove_dir_all(&scratch);
+    }
+    let mut results = results.into_inner().unwrap_or_else(|p| p.into_inner());
+    results.sort_by_key(|(i, _)| *i);
+    Ok(results.into_iter().map(|(_, r)| r).collect())
+}
+
+fn run_trial(
+    plan: &EvalPlan,
+    factory: PolicyFactory,
+    task: u8,
+    subject: &str,
+    trial: u32,
+    audit_dir: &Path,
+) -> TrialResult {
+    let wall = std::time::Instant::now();
+    let mut config = SessionConfig::default();
+    config.task.task = task;
+    config.task.start_pose = (trial % 8) as usize;
+    config.task.max_scan_s = plan.max_scan_s;
+    config.task.hold_s = 0.0;
+    config.sensors.subject = subject.to_string();
+    config.sensors.images_in_observations = policy_uses_images(&plan.policy);
+    config.policy.spec = plan.policy.clone();
+    config.policy.seed = u64::from(trial);
+    config.robot.lock_step = true;
+    config.audit.dir = audit_dir.to_path_buf();
+    config.audit.images = plan.audit_dir.is_some() && config.sensors.images_in_observations;
+    config.audit.robot_state = plan.audit_dir.is_some();
+    config.operator.auto_acknowledge_s = Some(0.5);
+    let name = format!("task{task}-{subject}-trial{trial}.mcap");
+    let options = SetupOptions {
+        audit_file_name: Some(name.clone()),
+        ..SetupOptions::default()
+    };
+    let mut result = TrialResult {
+        task,
+        subject: subject.to_string(),
+        trial,
+        success: false,
+        timesteps: 0,
+        max_true_force_n: 0.0,
+        interventions: 0,
+        ticks: 0,
+        faults: Vec::new(),
+        robot_time_s: 0.0,
+        wall_s: 0.0,
+        audit_log: plan.audit_dir.as_ref().map(|d| d.join(&name)),
+        error: None,
+    };
+    let _ = std::fs::remove_file(audit_dir.join(&name));
+    let outcome = prepare(
+        config,
+        factory,
+        Box::new(ScriptedOperator::new(Some(0.5))),
+        &options,
+    )
+    .map_err(|e| e.to_string())
+    .and_then(|prepared| {
+        let report = crate::session::run(prepared.parts).map_err(|e| e.to_string());
+        if let Some(twin) = prepared.twin {
+            twin.shutdown();
+        }
+        report
+    });
+    match outcome {
+        Ok(report) => {
+            result.success = report.success == Some(true);
+            result.timesteps = report.success_tick.unwrap_or(report.scan_ticks);
+            result.max_true_force_n = report.max_true_force_n.unwrap_or(0.0);
+            result.interventions = report.interventions;
+            result.ticks = report.ticks;
+            result.faults = report
+                .faults
+                .iter()
+                .map(|f| format!("{}/{}: {}", f.source, f.code, f.message))
+                .collect();
+            result.robot_time_s = report.robot_time_s;
+        }
+        Err(e) => result.error = Some(e),
+    }
+    result.wall_s = wall.elapsed().as_secs_f64();
+    result
+}
+
+/// Per-task aggregate.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct TaskSummary {
+    /// Task number.
+    pub task: u8,
+    /// Trials run.
+    pub trials: usize,
+    /// Successful trials.
+    pub successes: usize,
+    /// Success rate in [0, 1].
+    pub success_rate: f64,
+    /// Mean timesteps of the successful trials (absent: none succeeded).
+    pub mean_timesteps: Option<f64>,
+}
+
+/// Aggregates per task, in task order.
+pub fn summarise(results: &[TrialResult]) -> Vec<TaskSummary> {
+    let mut tasks: Vec<u8> = results.iter().map(|r| r.task).collect();
+    tasks.sort_unstable();
+    tasks.dedup();
+    tasks
+        .into_iter()
+        .map(|task| {
+            let of: Vec<&TrialResult> = results.iter().filter(|r| r.task == task).collect();
+            let ok: Vec<&&TrialResult> = of.iter().filter(|r| r.success).collect();
+            TaskSummary {
+                task,
+                trials: of.len(),
+                successes: ok.len(),
+                success_rate: ok.len() as f64 / of.len().max(1) as f64,
+                mean_timesteps: (!ok.is_empty())
+                    .then(|| ok.iter().map(|r| r.timesteps as f64).sum::<f64>() / ok.len() as f64),
+            }
+        })
+        .collect()
+}
+
+/// The Markdown table, laid out like the paper's Table 1: one row per policy, per task the
+/// success rate and mean timesteps, then the average.
+pub fn markdown_table(policy: &str, results: &[TrialResult]) -> String {
+    let summary = summarise(results);
+    let mut header = String::from("| Policy |");
+    let mut rule = String::from("|---|");
+    let mut row = format!("| {policy} |");
+    for t in &summary {
+        header.push_str(&format!(" Task {} SR | Task {} steps |", t.task, t.task));
+        rule.push_str("---:|---:|");
+        row.push_str(&format!(
+            " {:.1}% | {} |",
+            100.0 * t.success_rate,
+            t.mean_timesteps
+                .map_or_else(|| "-".to_string(), |m| format!("{m:.1}"))
+        ));
+    }
+    let n = summary.len().max(1) as f64;
+    let mean_rate = summary.iter().map(|t| t.success_rate).sum::<f64>() / n;
+    let steps: Vec<f64> = summary.iter().filter_map(|t| t.mean_timesteps).collect();
+    header.push_str(" Avg SR | Avg steps |");
+    rule.push_str("---:|---:|");
+    row.push_str(&format!(
+        " {:.1}% | {} |",
+        100.0 * mean_rate,
+        if steps.is_empty() {
+            "-".into()
+        } else {
+            format!("{:.1}", steps.iter().sum::<f64>() / steps.len() as f64)
+        }
+    ));
+    format!(
+        "{header}\n{rule}\n{row}\n\nSR: success rate over {} trials per task (probe within 5 mm and 7 degrees of \
+         the target plane at scanning force, held 1 s). Steps: mean 15 Hz timesteps of the \
+         successful trials.\n",
+        summary.first().map_or(0, |t| t.trials)
+    )
+}
+
+/// Line colours of tasks 1-5 in the plot (RGB).
+pub const TASK_COLOURS: [[u8; 3]; 5] = [
+    [31, 119, 180],
+    [255, 127, 14],
+    [44, 160, 44],
+    [214, 39, 40],
+    [148, 103, 189],
+];
+
+/// A PNG plot: x the timestep, y the fraction of a task's trials that had succeeded by then;
+/// one step curve per task in [`TASK_COLOURS`]; grid lines every 10% and every 100 timesteps.
+pub fn plot_png(results: &[TrialResult], path: &Path) -> Result<(), String> {
+    const W: usize = 800;
+    const H: usize = 500;
+    const M: usize = 50;
+    let mut img = vec![255u8; W * H * 3];
+    let max_t = results
+        .iter()
+        .map(|r| r.timesteps)
+        .max()
+        .unwrap_or(1)
+        .max(1) as f64;
+    let x_of = |t: f64| M + ((t / max_t) * (W - 2 * M) as f64) as usize;
+    let y_of = |rate: f64| H - M - (rate.clamp(0.0, 1.0) * (H - 2 * M) as f64) as usize;
+    let mut put = |x: usize, y: usize, c: [u8; 3]| {
+        if x < W && y < H {
+            img[(y * W + x) * 3..(y * W + x) * 3 + 3].copy_from_slice(&c);
+        }
+    };
+    let grey = [210, 210, 210];
+    for k in 0..=10 {
+        let y = y_of(k as f64 / 10.0);
+        for x in M..W - M {
+            put(x, y, grey);
+        }
+    }
+    let mut t = 0.0;
+    while t <= max_t {
+        let x = x_of(t);
+        for y in M..H - M {
+            put(x, y, grey);
+        }
+        t += 100.0;
+    }
+    for x in M..W - M {
+        put(x, H - M, [0, 0, 0]);
+    }
+    for y in M..=H - M {
+        put(M, y, [0, 0, 0]);
+    }
+    for summary in summarise(results) {
+        let colour = TASK_COLOURS[(usize::from(summary.task).max(1) - 1) % 5];
+        let mut times: Vec<f64> = results
+            .iter()
+            .filter(|r| r.task == summary.task && r.success)
+            .map(|r| r.timesteps as f64)
+            .collect();
+        times.sort_by(f64::total_cmp);
+        let n = summary.trials.max(1) as f64;
+        let (mut px, mut py) = (x_of(0.0), y_of(0.0));
+        for (k, t) in times.iter().enumerate() {
+            let x = x_of(*t);
+            for xx in px..=x {
+                for w in 0..2 {
+                    put(xx, py + w, colour);
+                }
+            }
+            let y = y_of((k + 1) as f64 / n);
+            for yy in y..=py {
+                for w in 0..2 {
+                    put(x + w, yy, colour);
+                }
+            }
+            (px, py) = (x, y);
+        }
+        for xx in px..=x_of(max_t) {
+            for w in 0..2 {
+                put(xx, py + w, colour);
+            }
+        }
+    }
+    let file = std::fs::File::create(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), W as u32, H as u32);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    let mut writer = encoder
+        .write_header()
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    writer
+        .write_image_data(&img)
+        .map_err(|e| format!("{}: {e}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn result(task: u8, success: bool, timesteps: u64) -> TrialResult {
+        TrialResult {
+            task,
+            subject: "s".into(),
+            trial: 0,
+            success,
+            timesteps,
+            max_true_force_n: 0.0,
+            interventions: 0,
+            ticks: 0,
+            faults: vec![],
+            robot_time_s: 0.0,
+            wall_s: 0.0,
+            audit_log: None,
+            error: None,
+        }
+    }
+
+    #[test]
+    fn the_table_has_rates_and_mean_steps_of_successes() {
+        let r = vec![
+            result(1, true, 100),
+            result(1, true, 200),
+            result(1, false, 900),
+            result(2, false, 900),
+        ];
+        let s = summarise(&r);
+        assert_eq!(s[0].successes, 2);
+        assert_eq!(s[0].mean_timesteps, Some(150.0));
+        assert_eq!(s[1].mean_timesteps, None);
+        let table = markdown_table("expert", &r);
+        assert!(
+            table.contains("| expert | 66.7% | 150.0 | 0.0% | - | 33.3% | 150.0 |"),
+            "{table}"
+        );
+    }
+
+    #[test]
+    fn the_plot_is_a_png() {
+        let dir = std::env::temp_dir().join(format!("usvla-plot-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("plot.png");
+        plot_png(&[result(1, true, 100), result(4, true, 300)], &path).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        assert_eq!(&bytes[1..4], b"PNG");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

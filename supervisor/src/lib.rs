@@ -1,0 +1,46 @@
+//! The supervisor: the clinical-trial session around the safety core (DESIGN.md sections 3, 4
+//! and 9).
+//!
+//! A session ([`session::run`]) owns the UR7e driver, the safety filter, the audit writer,
+//! the sensors, the policy (on its own inference thread) and the operator. It runs the state
+//! machine of [`state::SupervisorState`] on the robot clock at 15 Hz: preflight, a scripted and
+//! filtered approach, contact, the scan with the policy in the loop, hold, retract, done, and from
+//! anywhere a fault that stops the arm and waits for the operator.
+//!
+//! Modules: [`config`] (the session TOML), [`registration`] (body surface from a depth image),
+//! [`chunks`] (chunk scheduling and blending), [`inference`] (the policy thread), [`sensors`]
+//! (cameras and ultrasound; the virtual patient in simulation), [`state`] (states and
+//! transitions), [`operator`] (console and scripted operators), [`motion`] (scripted steps),
+//! [`scene`] (the simulated scene), [`session`] (the tick loop), [`setup`] (building a session
+//! from its config), [`evaluation`] (the paper's protocol over many sessions).
+//!
+//! This crate must never send the arm anything but a `safety_qp::VerifiedCommand` (the driver's
+//! motion API takes nothing else), never keep moving when the audit log refuses a record, and
+//! never let a policy, a sensor or an operator block the tick loop.
+
+pub mod chunks;
+pub mod config;
+pub mod evaluation;
+pub mod inference;
+pub mod motion;
+pub mod operator;
+pub mod registration;
+pub mod scene;
+pub mod sensors;
+pub mod session;
+pub mod setup;
+pub mod state;
+
+/// Supervisor tick rate, Hz (DESIGN.md section 3).
+pub const TICK_HZ: f64 = 15.0;
+/// Supervisor tick period, s.
+pub const TICK_S: f64 = 1.0 / TICK_HZ;
+
+/// Nanoseconds of a robot time in seconds (negative or non-finite times map to 0).
+pub fn robot_ns(time_s: f64) -> u64 {
+    if time_s.is_finite() && time_s > 0.0 {
+        (time_s * 1e9).round() as u64
+    } else {
+        0
+    }
+}

@@ -1,0 +1,198 @@
+//! Cameras and ultrasound as the supervisor sees them, and the simulation's ground truth.
+//!
+//! [`Sensors`] is what the tick loop asks for images; [`SimSensors`] renders them from the
+//! virtual patient (the twin's "hardware"). [`GroundTruth`] scores a simulated session against
+//! the task's target plane; it is never shown to a policy.
+
+use crate::registration::{DepthCamera, DepthFrame};
+use nalgebra::{Isometry3, Vector3};
+use policy_api::Image;
+use sim::{ImageRenderer, SuccessCriteria, SuccessTracker, Task, VirtualPatient};
+
+/// Side depth camera resolution, px (square): finer than the 224 px policy images.
+pub const DEPTH_SIZE: usize = 448;
+
+/// The images of one observation.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Frames {
+    /// Live ultrasound frame (grey).
+    pub ultrasound: Image,
+    /// Robot time the ultrasound frame was acquired, s.
+    pub ultrasound_time_s: f64,
+    /// Side RGB camera.
+    pub side: Image,
+    /// Wrist RGB camera.
+    pub wrist: Image,
+}
+
+/// Why a sensor could not deliver.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("sensor {sensor}: {reason}")]
+pub struct SensorError {
+    /// Which sensor.
+    pub sensor: String,
+    /// Why.
+    pub reason: String,
+}
+
+/// Image sources.
+pub trait Sensors: Send {
+    /// The images for an observation with the probe at `tcp` (measured) at `robot_time_s`.
+    fn frames(&mut self, tcp: &Isometry3<f64>, robot_time_s: f64) -> Result<Frames, SensorError>;
+    /// One depth frame of the side depth camera, for body-surface registration.
+    fn depth(&mut self, tcp: &Isometry3<f64>, robot_time_s: f64)
+    -> Result<DepthFrame, SensorError>;
+    /// One line naming the sources.
+    fn describe(&self) -> String;
+}
+
+/// Images rendered from the virtual patient.
+pub struct SimSensors {
+    patient: VirtualPatient,
+    renderer: ImageRenderer,
+    freeze_ultrasound_after_s: Option<f64>,
+    frozen: Option<(Image, f64)>,
+}
+
+impl SimSensors {
+    /// Sensors looking at `patient`.
+    pub fn new(patient: VirtualPatient) -> Self {
+        let renderer = ImageRenderer::new(&patient);
+        Self {
+            patient,
+            renderer,
+            freeze_ultrasound_after_s: None,
+            frozen: None,
+        }
+    }
+
+    /// Fault injection: from `time_s` on the ultrasound keeps delivering its last frame (a
+    /// frozen frame grabber), stamped with the time it was really acquired.
+    pub fn freeze_ultrasound_after(&mut self, time_s: f64) {
+        self.freeze_ultrasound_after_s = Some(time_s);
+    }
+}
+
+impl Sensors for SimSensors {
+    fn frames(&mut self, tcp: &Isometry3<f64>, robot_time_s: f64) -> Result<Frames, SensorError> {
+        let images = self.renderer.render(&self.patient, tcp, robot_time_s);
+        let frozen = self
+            .freeze_ultrasound_after_s
+            .is_some_and(|t| robot_time_s >= t);
+        let (ultrasound, ultrasound_time_s) = match (&self.frozen, frozen) {
+            (Some((image, time_s)), true) => (image.clone(), *time_s),
+            _ => {
+                self.frozen = Some((images.ultrasound.clone(), robot_time_s));
+                (images.ultrasound, robot_time_s)
+            }
+        };
+        Ok(Frames {
+            ultrasound,
+            ultrasound_time_s,
+            side: images.side,
+            wrist: images.wrist,
+        })
+    }
+
+    fn depth(
+        &mut self,
+        tcp: &Isometry3<f64>,
+        robot_time_s: f64,
+    ) -> Result<DepthFrame, SensorError> {
+        let camera = sim::PinholeCamera::side(DEPTH_SIZE);
+        let (_, d) = sim::render_rgb_depth(&camera, &self.patient, tcp, robot_time_s);
+        let c = d.camera;
+        Ok(DepthFrame {
+            height: d.height,
+            width: d.width,
+            depth_m: d.depth_m,
+            camera: DepthCamera {
+                eye_m: c.eye.into(),
+                forward: c.forward.into(),
+                right: c.right.into(),
+                down: c.down.into(),
+                fov_rad: c.fov_rad,
+            },
+        })
+    }
+
+    fn describe(&self) -> String {
+        format!("virtual patient {}", self.patient.subject.name)
+    }
+}
+
+/// What the simulation knows and the supervisor must not: the target plane and the true
+/// contact. Scores a session with the success test of DESIGN.md section 7.
+pub struct GroundTruth {
+    /// The patient.
+    pub patient: VirtualPatient,
+    /// The task.
+    pub task: Task,
+    tracker: SuccessTracker,
+    first_tick: Option<u64>,
+}
+
+/// One scored tick.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Score {
+    /// Whether the success test has passed (view held long enough).
+    pub succeeded: bool,
+    /// Distance of the probe from the target plane, m.
+    pub plane_distance_m: f64,
+    /// Angle from the target plane, rad.
+    pub plane_angle_rad: f64,
+    /// True axial contact force, N.
+    pub axial_force_n: f64,
+}
+
+impl GroundTruth {
+    /// Ground truth for `task` on `patient`.
+    pub fn new(patient: VirtualPatient, task: Task) -> Self {
+        Self {
+            patient,
+            task,
+            tracker: SuccessTracker::new(SuccessCriteria::default()),
+            first_tick: None,
+        }
+    }
+
+    /// Scores the true TCP pose at `tick` (15 Hz ticks of the scan, counted from the first
+    /// call).
+    pub fn score(
+        &mut self,
+        tick: u64,
+        tcp: &Isometry3<f64>,
+        velocity_m_s: &Vector3<f64>,
+        time_s: f64,
+    ) -> Score {
+        let first = *self.first_tick.get_or_insert(tick);
+        let contact = self.patient.contact_detail(tcp, velocity_m_s, time_s);
+        let error = self.task.plane_error(&self.patient, tcp, time_s);
+        let succeeded = self
+            .tracker
+            .update(tick - first, &error, contact.axial_force_n);
+        Score {
+            succeeded,
+            plane_distance_m: error.position_m(),
+            plane_angle_rad: error.angle_rad,
+            axial_force_n: contact.axial_force_n,
+        }
+    }
+
+    /// Scan tick (from the first scored tick) at which the success test passed.
+    pub fn succeeded_at(&self) -> Option<u64> {
+        self.tracker.succeeded_at_tick
+    }
+
+    /// The true skin height at a base-frame `(x, y)` at `time_s` (none off the torso), m.
+    pub fn skin_height(&self, x: f64, y: f64, time_s: f64) -> Option<f64> {
+        let patient = self.patient.patient_pose_at(time_s);
+        let p = patient.inverse_transform_point(&nalgebra::Point3::new(x, y, 0.0));
+        let z =
+            self.patient
+                .anatomy
+                .torso
+                .surface_z(p.x, p.y, self.patient.breathing_state(time_s))?;
+        Some((patient * nalgebra::Point3::new(p.x, p.y, z)).z)
+    }
+}

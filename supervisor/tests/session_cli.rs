@@ -1,0 +1,92 @@
+//! `usvla demo`, `usvla eval` and `usvla run` as a user runs them.
+
+use std::process::Command;
+
+fn usvla(args: &[&str]) -> (i32, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_usvla"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+fn scratch(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("usvla-cli-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+#[test]
+fn the_demo_reaches_the_view_and_its_log_verifies_and_replays() {
+    let dir = scratch("demo");
+    let out = dir.join("logs");
+    let (code, stdout, stderr) = usvla(&["demo", "--out", out.to_str().unwrap()]);
+    assert_eq!(code, 0, "{stdout}{stderr}");
+    assert!(stdout.contains("success              yes"), "{stdout}");
+    assert!(
+        stdout.contains("verified: chain, signatures, completeness"),
+        "{stdout}"
+    );
+    let log = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.extension().is_some_and(|e| e == "mcap"))
+        .expect("an MCAP file");
+    let (code, stdout, _) = usvla(&["audit", "verify", log.to_str().unwrap()]);
+    assert_eq!(code, 0, "{stdout}");
+    let (code, stdout, _) = usvla(&["audit", "replay", log.to_str().unwrap()]);
+    assert_eq!(code, 0, "{stdout}");
+    let report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(report["mismatches"].as_array().unwrap().len(), 0);
+    assert!(report["ticks_replayed"].as_u64().unwrap() > 100);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn bad_demo_and_eval_options_are_one_line_errors() {
+    for args in [
+        vec!["demo", "--task", "9"],
+        vec!["demo", "--subject", "alice"],
+        vec!["demo", "--policy", "nonsense"],
+        vec!["eval", "--policy", "hold", "--tasks", "0"],
+        vec!["eval", "--policy", "hold", "--trials", "0"],
+        vec!["run", "--config", "/nonexistent/session.toml"],
+    ] {
+        let (code, _, stderr) = usvla(&args);
+        assert_eq!(code, 2, "{args:?}: {stderr}");
+        assert_eq!(stderr.trim().lines().count(), 1, "{args:?}: {stderr}");
+    }
+}
+
+#[test]
+fn eval_writes_json_a_table_and_a_plot() {
+    let dir = scratch("eval");
+    let json = dir.join("eval.json");
+    let (code, stdout, stderr) = usvla(&[
+        "eval",
+        "--policy",
+        "expert",
+        "--tasks",
+        "1,4",
+        "--subjects",
+        "heldout-22.9",
+        "--trials",
+        "1",
+        "--out",
+        json.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{stdout}{stderr}");
+    let results: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(results["trials"].as_array().unwrap().len(), 2);
+    let table = std::fs::read_to_string(json.with_extension("md")).unwrap();
+    assert!(table.starts_with("| Policy |"), "{table}");
+    let png = std::fs::read(json.with_extension("png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+    std::fs::remove_dir_all(&dir).ok();
+}
