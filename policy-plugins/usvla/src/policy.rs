@@ -1,0 +1,261 @@
+//! The US-VLA network as a [`policy_api::Policy`]: observation in, 50 absolute
+//! roll-pitch-yaw TCP poses out.
+
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+use policy_api::{
+    ActionChunk, ActionConvention, ActionSpace, Observation, Policy, PolicyError, PolicyInfo,
+    RotationConvention,
+};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+
+use crate::NetError;
+use crate::checkpoint::{
+    CONFIG_FILE, CheckpointFiles, Loader, Manifest, NORM_STATS_FILE, RandomInit, TOKENIZER_FILE,
+    WEIGHTS_FILE, safetensors_bytes, write_with_manifest,
+};
+use crate::config::NetConfig;
+use crate::model::{NetInputs, UsvlaNet};
+use crate::nn::Init;
+use crate::norm::NormStats;
+use crate::preprocess::{Rgb, resize_with_pad, to_tensor, ultrasound};
+use crate::tokenize::{PromptTokenizer, prompt_text, tiny_tokenizer_json};
+
+/// Seed of the flow-matching noise stream when none is given.
+pub const DEFAULT_NOISE_SEED: u64 = 0;
+
+/// The device the network runs on: CUDA device 0 when built with `cuda` and available,
+/// else the CPU.
+pub fn default_device() -> Device {
+    #[cfg(feature = "cuda")]
+    {
+        if let Ok(d) = Device::new_cuda(0) {
+            return d;
+        }
+    }
+    Device::Cpu
+}
+
+/// Options of [`init_checkpoint`].
+#[derive(Clone, Copy, Debug)]
+pub struct InitOptions {
+    /// Seed of the weight stream.
+    pub seed: u64,
+    /// Storage dtype of `model.safetensors` (f32 or bf16).
+    pub dtype: DType,
+    /// Initialisation of `fusion.out_proj` (zeros as in the paper, or random for tests).
+    pub fusion_out: Init,
+}
+
+/// Writes a randomly initialised checkpoint directory in the real layout (config, weights,
+/// unit norm stats, the tiny tokenizer, manifest). Returns the manifest.
+pub fn init_checkpoint(
+    config: &NetConfig,
+    options: &InitOptions,
+    dir: &Path,
+) -> Result<Manifest, NetError> {
+    config.validate()?;
+    if !matches!(options.dtype, DType::F32 | DType::BF16) {
+        return Err(NetError::Config("weights are stored as f32 or bf16".into()));
+    }
+    let mut init = RandomInit::new(options.seed, &Device::Cpu, DType::F32);
+    UsvlaNet::new(config, &mut init, options.fusion_out)?;
+    let weights = safetensors_bytes(&init.tensors, options.dtype)?;
+    let stats = NormStats::unit(config.state_dim, config.action_dim);
+    write_with_manifest(
+        dir,
+        &[
+            (CONFIG_FILE, config.to_json().into_bytes()),
+            (WEIGHTS_FILE, weights),
+            (NORM_STATS_FILE, stats.to_json().into_bytes()),
+            (TOKENIZER_FILE, tiny_tokenizer_json().into_bytes()),
+        ],
+    )
+}
+
+/// The native US-VLA policy.
+pub struct UsvlaPolicy {
+    net: UsvlaNet,
+    stats: NormStats,
+    tokenizer: PromptTokenizer,
+    weights_sha256: String,
+    noise_seed: u64,
+    rng: ChaCha8Rng,
+}
+
+impl UsvlaPolicy {
+    /// Loads a checkpoint directory (manifest-verified) to compute in `dtype`.
+    pub fn load(dir: &Path, device: &Device, dtype: DType) -> Result<Self, NetError> {
+        let files = CheckpointFiles::read(dir)?;
+        let config = files.config.clone();
+        let mut loader = Loader::from_bytes(&files.weights, device, dtype)?;
+        let net = UsvlaNet::new(&config, &mut loader, Init::Zeros)?;
+        if loader.unused() > 0 {
+            tracing::debug!(unused = loader.unused(), "checkpoint tensors not used");
+        }
+        let stats = NormStats::from_json(&files.norm_stats, config.state_dim, config.action_dim)?;
+        let tokenizer = PromptTokenizer::from_bytes(&files.tokenizer, config.vocab_size)?;
+        Ok(Self {
+            net,
+            stats,
+            tokenizer,
+            weights_sha256: files.weights_sha256,
+            noise_seed: DEFAULT_NOISE_SEED,
+            rng: ChaCha8Rng::seed_from_u64(DEFAULT_NOISE_SEED),
+        })
+    }
+
+    /// Re-seeds the noise stream (also applied on [`Policy::reset`]).
+    pub fn set_noise_seed(&mut self, seed: u64) {
+        self.noise_seed = seed;
+        self.rng = ChaCha8Rng::seed_from_u64(seed);
+    }
+
+    /// The network.
+    pub fn net(&self) -> &UsvlaNet {
+        &self.net
+    }
+
+    /// Preprocesses an observation into network inputs.
+    pub fn prepare(&self, observation: &Observation) -> Result<NetInputs, NetError> {
+        let c = self.net.config();
+        if observation.state.len() < c.state_dim {
+            return Err(NetError::Input(format!(
+                "state has {} values, expected {}",
+                observation.state.len(),
+                c.state_dim
+            )));
+        }
+        let state = &observation.state[..c.state_dim];
+        if let Some(i) = state.iter().position(|v| !v.is_finite()) {
+            return Err(NetError::Input(format!("state[{i}] is not finite")));
+        }
+        let normalized = self.stats.state()?.normalize(state);
+        let text = prompt_text(&observation.prompt, &normalized);
+        let (tokens, token_valid) = self.tokenizer.encode(&text, c.max_token_len)?;
+        let device = self.net.device();
+        let side = c.vision.image_size;
+        let cameras = [&observation.side_camera, &observation.wrist_camera];
+        let mut images = Vec::with_capacity(c.num_cameras);
+        let mut image_valid = Vec::with_capacity(c.num_cameras);
+        for i in 0..c.num_cameras {
+            match cameras.get(i).and_then(|c| c.as_ref()) {
+                Some(image) => {
+                    let rgb = resize_with_pad(&Rgb::from_image(image)?, side);
+                    images.push(to_tensor(&rgb, device)?);
+                    image_valid.push(true);
+                }
+                None => {
+                    images.push(Tensor::full(-1f32, (3, side, side), device)?);
+                    image_valid.push(false);
+                }
+            }
+        }
+        let ultrasound = match &observation.ultrasound {
+            Some(image) => Some(to_tensor(
+                &ultrasound(&Rgb::from_image(image)?, c.usfm.image_size),
+                device,
+            )?),
+            None => None,
+        };
+        Ok(NetInputs {
+            images,
+            image_valid,
+            tokens,
+            token_valid,
+            ultrasound,
+        })
+    }
+
+    /// Draws `[chunk, max_action_dim]` standard normal noise from the policy's stream.
+    pub fn draw_noise(&mut self) -> Result<Tensor, NetError> {
+        let c = self.net.config();
+        let n = c.chunk_length * c.max_action_dim;
+        let values: Vec<f32> = (0..n)
+            .map(|_| StandardNormal.sample(&mut self.rng))
+            .collect();
+        Ok(Tensor::from_vec(
+            values,
+            (c.chunk_length, c.max_action_dim),
+            self.net.device(),
+        )?)
+    }
+
+    /// One inference from caller-provided noise (`chunk x max_action_dim` rows); returns
+    /// unnormalised actions, `chunk x action_dim`.
+    pub fn infer_with_noise(
+        &self,
+        observation: &Observation,
+        noise: &[Vec<f32>],
+    ) -> Result<Vec<Vec<f64>>, NetError> {
+        let c = self.net.config();
+        if noise.len() != c.chunk_length || noise.iter().any(|r| r.len() != c.max_action_dim) {
+            return Err(NetError::Input(format!(
+                "noise must be {} rows of {} values",
+                c.chunk_length, c.max_action_dim
+            )));
+        }
+        let flat: Vec<f32> = noise.iter().flatten().copied().collect();
+        let noise = Tensor::from_vec(flat, (c.chunk_length, c.max_action_dim), self.net.device())?;
+        self.run(observation, &noise)
+    }
+
+    fn run(&self, observation: &Observation, noise: &Tensor) -> Result<Vec<Vec<f64>>, NetError> {
+        let inputs = self.prepare(observation)?;
+        let x = self.net.sample_actions(&inputs, noise, true)?;
+        let rows: Vec<Vec<f32>> = x.to_dtype(DType::F32)?.to_vec2()?;
+        let stats = self.stats.actions()?;
+        let dim = self.net.config().action_dim;
+        Ok(rows
+            .iter()
+            .map(|r| {
+                let row: Vec<f64> = r[..dim].iter().map(|&v| f64::from(v)).collect();
+                stats.unnormalize(&row)
+            })
+            .collect())
+    }
+}
+
+fn failed(e: NetError) -> PolicyError {
+    match e {
+        NetError::Input(m) => PolicyError::Shape(m),
+        other => PolicyError::Failed(other.to_string()),
+    }
+}
+
+impl Policy for UsvlaPolicy {
+    fn info(&self) -> PolicyInfo {
+        PolicyInfo {
+            name: "us-vla".into(),
+            version: format!(
+                "usvla-net {} ({})",
+                env!("CARGO_PKG_VERSION"),
+                self.net.config().name
+            ),
+            convention: ActionConvention {
+                space: ActionSpace::AbsoluteTcpPose,
+                rotation: RotationConvention::RollPitchYaw,
+            },
+            chunk_length: self.net.config().chunk_length,
+            weights_sha256: Some(self.weights_sha256.clone()),
+        }
+    }
+
+    fn reset(&mut self) -> Result<(), PolicyError> {
+        self.rng = ChaCha8Rng::seed_from_u64(self.noise_seed);
+        Ok(())
+    }
+
+    fn infer(&mut self, observation: &Observation) -> Result<ActionChunk, PolicyError> {
+        let noise = self.draw_noise().map_err(failed)?;
+        let actions = self.run(observation, &noise).map_err(failed)?;
+        Ok(ActionChunk {
+            observation_tick: observation.tick,
+            convention: self.info().convention,
+            actions,
+        })
+    }
+}
