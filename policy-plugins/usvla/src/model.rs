@@ -624,8 +624,16 @@ impl Usfm {
     }
 }
 
-/// The ultrasound fusion block: queries from the prefix output, keys and values from the
-/// projected ultrasound tokens.
+/// The ultrasound fusion block (DESIGN.md section 5), computed once per inference:
+///
+/// ```text
+/// u   = us_proj(usfm_tokens)                       [256, D]
+/// h   = p + MHA(norm_q(p), norm_kv(u))             p: final-normed prefix output [P, D]
+/// h   = h + fc2(gelu_erf(fc1(h)))
+/// out = out_proj(norm_out(h))                      [P, E], zero-initialised projection
+/// ```
+/// and `out[P - 50..P]` is added to the expert's last 50 outputs before `action_out_proj`.
+/// LayerNorms use eps 1e-5; the attention has `fusion.heads` heads of `D / heads` with biases.
 pub struct Fusion {
     us_proj: Linear,
     norm_q: LayerNorm,

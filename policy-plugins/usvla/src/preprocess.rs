@@ -424,6 +424,30 @@ mod tests {
     }
 
     #[test]
+    fn clahe_matches_opencv_bit_for_bit() {
+        // Outputs of cv2.createCLAHE(2.0, (8, 8)).apply (reference/make_clahe_golden.py).
+        for (h, w) in [(224usize, 224usize), (100, 130)] {
+            let input: Vec<u8> = (0..h * w)
+                .map(|i| {
+                    let (y, x) = ((i / w) as u64, (i % w) as u64);
+                    (((x * x + 3 * y * y + x * y) / 37 + (x ^ y) % 23) % 256) as u8
+                })
+                .collect();
+            let path = format!(
+                "{}/tests/golden/clahe_{h}x{w}.u8",
+                env!("CARGO_MANIFEST_DIR")
+            );
+            let expected = std::fs::read(path).unwrap();
+            let out = clahe(&input, h, w, 2.0, 8, 8);
+            let differing = out.iter().zip(&expected).filter(|(a, b)| a != b).count();
+            assert_eq!(
+                differing, 0,
+                "{h}x{w}: {differing} pixels differ from OpenCV"
+            );
+        }
+    }
+
+    #[test]
     fn grey_survives_the_lab_round_trip() {
         for v in [0u8, 1, 17, 64, 128, 200, 255] {
             let back = lab_to_rgb(rgb_to_lab([v, v, v]));

@@ -209,6 +209,23 @@ mod tests {
         assert_eq!(ids.len(), 3);
     }
 
+    proptest::proptest! {
+        #[test]
+        fn tokenizer_parser_never_panics(bytes in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..512)) {
+            let _ = PromptTokenizer::from_bytes(&bytes, TINY_VOCAB_SIZE);
+        }
+
+        #[test]
+        fn mutated_tokenizer_never_panics(pos in 0usize..10_000, byte in proptest::prelude::any::<u8>()) {
+            let mut text = tiny_tokenizer_json().into_bytes();
+            let i = pos % text.len();
+            text[i] = byte;
+            if let Ok(t) = PromptTokenizer::from_bytes(&text, TINY_VOCAB_SIZE) {
+                let _ = t.encode("Task: acquire the aorta, State: 1 2;\nAction: ", 48);
+            }
+        }
+    }
+
     #[test]
     fn broken_tokenizer_files_are_errors() {
         assert!(PromptTokenizer::from_bytes(b"{not json", 10).is_err());

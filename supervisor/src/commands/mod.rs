@@ -6,3 +6,4 @@ pub mod policy;
 pub mod safety;
 pub mod sim;
 pub mod twin;
+pub mod usvla_net;

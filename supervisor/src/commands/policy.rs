@@ -20,7 +20,7 @@ pub struct PolicyArgs {
 enum PolicyCommand {
     /// Serve a policy over the openpi WebSocket protocol (any openpi client can use it).
     Serve {
-        /// hold, scripted:NAME, adversarial:SEED[:ATTACKS], replay:FILE, manifest:FILE, or
+        /// hold, scripted:NAME, adversarial:SEED[:ATTACKS], replay:FILE, manifest:FILE, usvla:DIR, or
         /// openpi://host:port (relays another server).
         #[arg(long)]
         policy: String,
@@ -60,6 +60,10 @@ enum PolicyCommand {
         #[arg(long, default_value_t = 1)]
         repeat: u32,
     },
+    /// Write a randomly initialised US-VLA checkpoint in the real layout.
+    Init(super::usvla_net::InitArgs),
+    /// Run one inference from a saved observation (JSON) and print the actions as JSON.
+    Infer(super::usvla_net::InferArgs),
 }
 
 /// Wire type of served actions.
@@ -106,6 +110,8 @@ pub fn run(args: PolicyArgs) -> Result<()> {
             }
             Ok(())
         }
+        PolicyCommand::Init(args) => super::usvla_net::init(args),
+        PolicyCommand::Infer(args) => super::usvla_net::infer(args),
     }
 }
 
@@ -128,7 +134,10 @@ pub fn policy_from_spec(spec: &str) -> Result<Box<dyn Policy>> {
     if let Some(path) = spec.strip_prefix("manifest:") {
         return policy_from_manifest(std::path::Path::new(path));
     }
-    if spec == "expert" || spec.starts_with("usvla:") {
+    if let Some(dir) = spec.strip_prefix("usvla:") {
+        return super::usvla_net::load_policy(dir);
+    }
+    if spec == "expert" {
         bail!(
             "policy spec {spec:?} is not available in `usvla policy` yet (it belongs to the sim / usvla-net crates)"
         );
