@@ -492,6 +492,9 @@ mod tests {
             (85_000_000..88_000_000).contains(&counts.usfm),
             "{counts:?}"
         );
+        // Hand count: SigLIP 414,803,696 + Gemma 2,508,531,712 + expert 430,098,464
+        // + USFM 85,761,984 + fusion 37,254,144.
+        assert_eq!(counts.total(), 3_476_450_000);
         assert_eq!(counts.bf16_bytes(), 2 * counts.total());
     }
 

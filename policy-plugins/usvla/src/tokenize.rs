@@ -122,8 +122,12 @@ pub struct PromptTokenizer {
 impl PromptTokenizer {
     /// Parses `tokenizer.json` bytes; ids must fit `vocab_size`.
     pub fn from_bytes(bytes: &[u8], vocab_size: usize) -> Result<Self, NetError> {
-        let tokenizer = Tokenizer::from_bytes(bytes)
-            .map_err(|e| NetError::Tokenizer(format!("tokenizer.json: {e}")))?;
+        // `tokenizers` 0.23 panics (`expect("Helper")` in its decoder deserialiser) on some
+        // malformed files instead of returning an error: contain that here.
+        let parsed = std::panic::catch_unwind(|| Tokenizer::from_bytes(bytes)).map_err(|_| {
+            NetError::Tokenizer("tokenizer.json: malformed (parser panicked)".into())
+        })?;
+        let tokenizer = parsed.map_err(|e| NetError::Tokenizer(format!("tokenizer.json: {e}")))?;
         let size = tokenizer.get_vocab_size(true);
         if size > vocab_size {
             return Err(NetError::Tokenizer(format!(
