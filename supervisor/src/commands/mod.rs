@@ -8,3 +8,4 @@ pub mod run;
 pub mod safety;
 pub mod sim;
 pub mod twin;
+pub mod usvla_net;
