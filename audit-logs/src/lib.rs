@@ -8,7 +8,10 @@
 //! - [`verify()`] checks CRCs, the chain, the signatures, the checkpoint cadence and the
 //!   completeness of a session; [`recover()`] salvages a file whose writer was killed;
 //!   [`replay()`] re-runs the safety filter on every logged request and compares bit for bit;
-//!   [`summarise()`] tells what happened.
+//!   [`summarise()`] tells what happened; [`decode::read_records`] reads any session as typed
+//!   records.
+//! - With the cargo feature `rerun`, `rerun_export` writes a session as a Rerun recording
+//!   (`.rrd`) or streams records live to a Rerun viewer.
 //!
 //! Our own records are JSON with JSON schemas; images, poses, transforms and log lines use
 //! Foxglove's well-known schemas in their JSON encoding (`jsonschema` schemas, bytes as base64),
@@ -20,10 +23,13 @@
 use std::path::Path;
 
 pub mod chain;
+pub mod decode;
 pub mod reader;
 pub mod records;
 pub mod recover;
 pub mod replay;
+#[cfg(feature = "rerun")]
+pub mod rerun_export;
 pub mod summary;
 pub mod synthetic;
 pub mod verify;
@@ -71,6 +77,9 @@ pub enum AuditError {
     /// A file is not something this tool can work with (reported with the reason).
     #[error("{0}")]
     Invalid(String),
+    /// The Rerun recording stream refused a record or could not be written.
+    #[error("rerun: {0}")]
+    Rerun(String),
 }
 
 impl AuditError {

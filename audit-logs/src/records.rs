@@ -619,6 +619,60 @@ impl Payload for LogLine {
     const SCHEMA_NAME: &'static str = "foxglove.Log";
 }
 
+impl LogLine {
+    /// One line a policy plugin printed, as a `foxglove.Log` line: logger name
+    /// `policy/<plugin>`, file `<stdout>` or `<stderr>`, line number the plugin's output
+    /// sequence number (saturating at `u32::MAX`; the message keeps the exact number when it
+    /// does); stderr lines are warnings. `stream` is `stdout` or `stderr`.
+    pub fn plugin_output(
+        robot_time_ns: u64,
+        plugin: &str,
+        stream: &str,
+        seq: u64,
+        text: &str,
+    ) -> LogLine {
+        let line = u32::try_from(seq).unwrap_or(u32::MAX);
+        LogLine {
+            timestamp: Time::from_ns(robot_time_ns),
+            level: if stream == "stderr" {
+                log_level::WARNING
+            } else {
+                log_level::INFO
+            },
+            message: if u64::from(line) == seq {
+                text.to_string()
+            } else {
+                format!("[{seq}] {text}")
+            },
+            name: format!("policy/{plugin}"),
+            file: format!("<{stream}>"),
+            line,
+        }
+    }
+
+    /// The error line that says `count` lines of a plugin's output were lost (its capture
+    /// buffer was full) right before line `before_seq`, so a gap is never silent.
+    pub fn plugin_output_dropped(
+        robot_time_ns: u64,
+        plugin: &str,
+        count: u64,
+        before_seq: u64,
+    ) -> LogLine {
+        LogLine {
+            timestamp: Time::from_ns(robot_time_ns),
+            level: log_level::ERROR,
+            message: format!(
+                "{count} lines of plugin output lost (capture buffer full): lines {} to {}",
+                before_seq.saturating_sub(count),
+                before_seq.saturating_sub(1)
+            ),
+            name: format!("policy/{plugin}"),
+            file: "<capture>".to_string(),
+            line: u32::try_from(before_seq).unwrap_or(u32::MAX),
+        }
+    }
+}
+
 /// JSON schema of the stored form of payload `T`.
 pub fn schema_json<T: Payload>() -> Vec<u8> {
     let schema = schemars::schema_for!(Envelope<T>);

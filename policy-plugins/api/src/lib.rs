@@ -251,6 +251,43 @@ pub enum PolicyError {
     Failed(String),
 }
 
+/// Which output pipe of a plugin process a line came from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OutputStream {
+    /// Standard output.
+    Stdout,
+    /// Standard error.
+    Stderr,
+}
+
+impl OutputStream {
+    /// `stdout` or `stderr`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Stdout => "stdout",
+            Self::Stderr => "stderr",
+        }
+    }
+}
+
+/// One line a plugin printed (for the audit log). Lines are numbered in capture order across
+/// both pipes; lines a full buffer had to drop are counted, never lost silently.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PluginOutputLine {
+    /// Number of this line among every line the plugin printed, from 0.
+    pub seq: u64,
+    /// Lines dropped (buffer full) right before this one: sequence numbers
+    /// `seq - dropped_before .. seq` are missing.
+    pub dropped_before: u64,
+    /// Its pipe.
+    pub stream: OutputStream,
+    /// Seconds since the plugin was started (wall clock).
+    pub elapsed_s: f64,
+    /// The text (lossy UTF-8, no line ending; an over-long line arrives in pieces).
+    pub text: String,
+}
+
 /// A policy plugin. Implementations may be in-process or proxies for remote servers.
 pub trait Policy: Send {
     /// Identity and action layout.
@@ -259,6 +296,11 @@ pub trait Policy: Send {
     fn reset(&mut self) -> Result<(), PolicyError>;
     /// Propose a chunk of actions for one observation.
     fn infer(&mut self, observation: &Observation) -> Result<ActionChunk, PolicyError>;
+    /// Output the plugin printed since the last call, oldest first (process plugins; others
+    /// print nothing). Cheap and non-blocking: call it every tick and log what it returns.
+    fn drain_output(&mut self) -> Vec<PluginOutputLine> {
+        Vec::new()
+    }
 }
 
 #[cfg(test)]

@@ -5,7 +5,8 @@
 //! - [`Adversarial`]: a seeded generator of hostile output (pushes into the patient, spins,
 //!   jumps, NaN bursts, huge values, wrong shapes, late and missing replies) for the safety
 //!   campaigns;
-//! - [`Replay`]: actions read from a JSON-lines file.
+//! - [`Replay`]: actions read from a JSON-lines file;
+//! - [`AuditReplay`]: the raw chunks a session's audit log recorded, in order.
 //!
 //! These are test and baseline policies. Their output is as untrusted as any other policy's:
 //! this crate must never be treated as safe output, nor skip the output check and safety filter.
@@ -19,10 +20,12 @@ use policy_api::{
 use thiserror::Error;
 
 mod adversarial;
+pub mod audit_replay;
 mod replay;
 mod scripted;
 
 pub use adversarial::{Adversarial, AdversarialConfig, Attack};
+pub use audit_replay::AuditReplay;
 pub use replay::Replay;
 pub use scripted::{Pattern, Scripted};
 
@@ -74,7 +77,8 @@ pub enum BuiltinSpec {
     Scripted(Pattern),
     /// `adversarial:SEED` or `adversarial:SEED:ATTACK,ATTACK`
     Adversarial(AdversarialConfig),
-    /// `replay:FILE`
+    /// `replay:FILE`: an audit log (MCAP content, or a `.mcap` name) replays its recorded
+    /// chunks ([`AuditReplay`]); anything else is a JSON-lines file ([`Replay`]).
     Replay(String),
 }
 
@@ -125,11 +129,21 @@ impl BuiltinSpec {
             Self::Hold => Box::new(Hold::new(us_vla_convention(), DEFAULT_CHUNK_LENGTH)),
             Self::Scripted(pattern) => Box::new(Scripted::new(*pattern, DEFAULT_CHUNK_LENGTH)),
             Self::Adversarial(config) => Box::new(Adversarial::new(config.clone())),
-            Self::Replay(path) => Box::new(Replay::from_file(
-                std::path::Path::new(path),
-                us_vla_convention(),
-                DEFAULT_CHUNK_LENGTH,
-            )?),
+            Self::Replay(path) => {
+                let file = std::path::Path::new(path);
+                let named_mcap = file
+                    .extension()
+                    .is_some_and(|e| e.eq_ignore_ascii_case("mcap"));
+                if named_mcap || audit_replay::is_mcap_file(file) {
+                    Box::new(AuditReplay::from_file(file, us_vla_convention())?)
+                } else {
+                    Box::new(Replay::from_file(
+                        file,
+                        us_vla_convention(),
+                        DEFAULT_CHUNK_LENGTH,
+                    )?)
+                }
+            }
         })
     }
 }

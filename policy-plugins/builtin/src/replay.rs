@@ -3,8 +3,7 @@
 //! Each non-empty line is either one action row (`[x, y, z, r, p, y]`) or an object with an
 //! `actions` array of rows (a recorded chunk, appended in order). The chunk for an observation
 //! `n` ticks after the first one (since the last reset) starts at row `n`; past the end the
-//! last row is held. Replaying from an audit log is not here yet: it needs the `audit-logs`
-//! reader, which this crate must not depend on before that crate exists.
+//! last row is held. Replaying from an audit log is [`crate::AuditReplay`].
 
 use std::path::Path;
 

@@ -2,7 +2,8 @@
 //! (`/healthz`), connects to, watches and stops.
 //!
 //! The child's stdout and stderr are captured line by line (for the audit log) into a bounded
-//! buffer. A child that exits, never becomes healthy or stops answering is a clean error: no
+//! buffer, numbered in capture order; [`Policy::drain_output`] hands them over, and a line the
+//! full buffer had to drop is counted on the next line kept, so none is lost silently. A child that exits, never becomes healthy or stops answering is a clean error: no
 //! call here waits longer than the manifest's start-up timeout or request deadline. The child
 //! runs in its own process group, which is terminated (TERM, then KILL) on stop or drop.
 
@@ -12,8 +13,10 @@ use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+pub use policy_api::OutputStream;
 use policy_api::{
-    ActionChunk, Observation, PluginKind, PluginManifest, Policy, PolicyError, PolicyInfo,
+    ActionChunk, Observation, PluginKind, PluginManifest, PluginOutputLine, Policy, PolicyError,
+    PolicyInfo,
 };
 use thiserror::Error;
 
@@ -25,25 +28,9 @@ const MAX_LINES: usize = 2000;
 /// Longest captured line, bytes; longer lines are cut.
 const MAX_LINE_BYTES: usize = 4096;
 
-/// Which pipe a line came from.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum OutputStream {
-    /// Standard output.
-    Stdout,
-    /// Standard error.
-    Stderr,
-}
-
-/// One captured line of the child's output.
-#[derive(Clone, Debug, PartialEq)]
-pub struct OutputLine {
-    /// Its pipe.
-    pub stream: OutputStream,
-    /// Seconds since the child was spawned.
-    pub elapsed_s: f64,
-    /// The text (lossy UTF-8, no line ending).
-    pub text: String,
-}
+/// One captured line of the child's output (numbered, with the count of dropped lines before
+/// it).
+pub type OutputLine = PluginOutputLine;
 
 /// Why a process plugin could not start or stopped working; one line each.
 #[derive(Debug, Error)]
@@ -85,7 +72,35 @@ pub enum ProcessError {
 #[derive(Default)]
 struct OutputLog {
     lines: VecDeque<OutputLine>,
-    dropped: u64,
+    /// Sequence number of the next line captured.
+    next_seq: u64,
+    /// Dropped lines not yet counted on a kept line (only while the buffer is empty).
+    pending_dropped: u64,
+    /// The last line captured, kept for error messages after the buffer was drained.
+    last: Option<String>,
+}
+
+impl OutputLog {
+    fn push(&mut self, stream: OutputStream, elapsed_s: f64, text: String, capacity: usize) {
+        if self.lines.len() >= capacity.max(1)
+            && let Some(old) = self.lines.pop_front()
+        {
+            let lost = old.dropped_before + 1;
+            match self.lines.front_mut() {
+                Some(next) => next.dropped_before += lost,
+                None => self.pending_dropped += lost,
+            }
+        }
+        self.last = Some(text.chars().take(300).collect());
+        self.lines.push_back(OutputLine {
+            seq: self.next_seq,
+            dropped_before: std::mem::take(&mut self.pending_dropped),
+            stream,
+            elapsed_s,
+            text,
+        });
+        self.next_seq += 1;
+    }
 }
 
 /// A running process plugin; a [`Policy`] that forwards to its server.
@@ -128,15 +143,7 @@ fn capture<R: Read + Send + 'static>(
                             }
                         }
                         let mut log = log.lock().unwrap_or_else(|p| p.into_inner());
-                        if log.lines.len() >= MAX_LINES {
-                            log.lines.pop_front();
-                            log.dropped += 1;
-                        }
-                        log.lines.push_back(OutputLine {
-                            stream,
-                            elapsed_s: start.elapsed().as_secs_f64(),
-                            text,
-                        });
+                        log.push(stream, start.elapsed().as_secs_f64(), text, MAX_LINES);
                     }
                 }
             }
@@ -148,10 +155,7 @@ fn capture<R: Read + Send + 'static>(
 
 fn last_line(log: &Mutex<OutputLog>) -> String {
     let log = log.lock().unwrap_or_else(|p| p.into_inner());
-    log.lines.back().map_or_else(
-        || "(none)".to_string(),
-        |l| l.text.chars().take(300).collect(),
-    )
+    log.last.clone().unwrap_or_else(|| "(none)".to_string())
 }
 
 /// Terminates the child's process group: TERM, up to `grace` to exit, then KILL.
@@ -291,11 +295,12 @@ impl ProcessPlugin {
     }
 
     /// Takes the output captured since the last call, and how many lines were dropped
-    /// because the buffer was full.
+    /// because the buffer was full (the sum of the lines' `dropped_before`).
     pub fn take_output(&self) -> (Vec<OutputLine>, u64) {
         let mut log = self.log.lock().unwrap_or_else(|p| p.into_inner());
-        let dropped = std::mem::take(&mut log.dropped);
-        (log.lines.drain(..).collect(), dropped)
+        let lines: Vec<OutputLine> = log.lines.drain(..).collect();
+        let dropped = lines.iter().map(|l| l.dropped_before).sum();
+        (lines, dropped)
     }
 
     /// The child's exit status if it has exited.
@@ -339,6 +344,10 @@ impl Policy for ProcessPlugin {
         self.client.reset()
     }
 
+    fn drain_output(&mut self) -> Vec<PluginOutputLine> {
+        self.take_output().0
+    }
+
     fn infer(&mut self, observation: &Observation) -> Result<ActionChunk, PolicyError> {
         if let Some(status) = self.exit_status() {
             return Err(PolicyError::Failed(format!(
@@ -362,5 +371,36 @@ impl Policy for ProcessPlugin {
 impl Drop for ProcessPlugin {
     fn drop(&mut self) {
         self.stop(Duration::from_secs(2));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_full_buffer_counts_what_it_drops_on_the_next_line_kept() {
+        let mut log = OutputLog::default();
+        for i in 0..10 {
+            log.push(OutputStream::Stdout, 0.0, format!("l{i}"), 3);
+        }
+        let kept: Vec<(u64, u64)> = log
+            .lines
+            .iter()
+            .map(|l| (l.seq, l.dropped_before))
+            .collect();
+        assert_eq!(kept, vec![(7, 7), (8, 0), (9, 0)]);
+        log.lines.clear();
+        // Capacity 1: a dropped line is carried until the next one is kept.
+        for i in 0..3 {
+            log.push(OutputStream::Stderr, 0.0, format!("e{i}"), 1);
+        }
+        let kept: Vec<(u64, u64)> = log
+            .lines
+            .iter()
+            .map(|l| (l.seq, l.dropped_before))
+            .collect();
+        assert_eq!(kept, vec![(12, 2)]);
+        assert_eq!(log.last.as_deref(), Some("e2"));
     }
 }

@@ -157,3 +157,73 @@ fn a_hang_mid_session_is_a_deadline_error_not_a_hang() {
     drop(plugin);
     assert!(!alive(pid), "dropping the plugin must stop a hung child");
 }
+
+#[test]
+fn every_line_a_plugin_prints_is_drained_in_order_and_numbered() {
+    let port = free_port();
+    let server = echo(port, &[]).join(" ");
+    let script = format!(
+        "i=0; while [ $i -lt 1500 ]; do echo \"out $i\"; i=$((i+1)); done; \
+         echo 'warming up' >&2; exec {server}"
+    );
+    let plugin = ProcessPlugin::spawn(&manifest(&["sh", "-c", &script], port, 20.0, 2000)).unwrap();
+    let mut policy: Box<dyn Policy> = Box::new(plugin);
+    let mut lines = Vec::new();
+    let until = Instant::now() + Duration::from_secs(20);
+    while !lines
+        .iter()
+        .any(|l: &policy_api::PluginOutputLine| l.text.contains("listening"))
+    {
+        assert!(Instant::now() < until, "no `listening` line: {lines:?}");
+        lines.extend(policy.drain_output());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // The numbering accounts for every line: contiguous, nothing dropped (1500 < the buffer).
+    for (i, l) in lines.iter().enumerate() {
+        assert_eq!((l.seq, l.dropped_before), (i as u64, 0), "{l:?}");
+    }
+    let out: Vec<&str> = lines
+        .iter()
+        .filter(|l| l.stream == policy_api::OutputStream::Stdout && l.text.starts_with("out "))
+        .map(|l| l.text.as_str())
+        .collect();
+    assert_eq!(out.len(), 1500);
+    assert!(
+        out.iter()
+            .enumerate()
+            .all(|(i, t)| *t == format!("out {i}"))
+    );
+    assert!(
+        lines
+            .iter()
+            .any(|l| l.stream == policy_api::OutputStream::Stderr && l.text == "warming up"),
+        "{lines:?}"
+    );
+    // Drained lines are gone; a policy without a process prints nothing.
+    policy.infer(&observation()).unwrap();
+    assert!(
+        policy
+            .drain_output()
+            .iter()
+            .all(|l| l.seq >= lines.len() as u64)
+    );
+    let mut hold = quiet_policy();
+    assert!(hold.drain_output().is_empty());
+}
+
+/// An in-process policy that prints nothing (the trait default).
+fn quiet_policy() -> impl Policy {
+    struct Quiet;
+    impl Policy for Quiet {
+        fn info(&self) -> policy_api::PolicyInfo {
+            unreachable!("not called")
+        }
+        fn reset(&mut self) -> Result<(), PolicyError> {
+            Ok(())
+        }
+        fn infer(&mut self, _: &Observation) -> Result<policy_api::ActionChunk, PolicyError> {
+            Err(PolicyError::Failed("quiet".into()))
+        }
+    }
+    Quiet
+}

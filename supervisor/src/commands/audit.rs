@@ -1,4 +1,4 @@
-//! `usvla audit verify|replay|recover|summary|keygen` (DESIGN.md section 9).
+//! `usvla audit verify|replay|recover|summary|export|keygen` (DESIGN.md section 9).
 //!
 //! Every command prints JSON on stdout and a one-line verdict on stderr. Exit codes: 0 success
 //! (verified; recovered without a cut; summary of a complete file; key written), 3 a verify
@@ -51,6 +51,17 @@ pub enum AuditCommand {
     Summary {
         /// The session file.
         file: PathBuf,
+    },
+    /// Export a session as a Rerun recording (.rrd): TCP path, nominal and filtered chunk
+    /// trajectories, probe and body surface in 3D, images, force, torque and constraint margins
+    /// as time series, state changes and the text log. Needs a build with the cargo feature
+    /// `rerun`. Exit 0 exported, 4 exported the readable part of an incomplete file.
+    Export {
+        /// The session file.
+        file: PathBuf,
+        /// The recording to write (must not exist).
+        #[arg(long, value_name = "OUT.rrd")]
+        rerun: PathBuf,
     },
     /// Generate an ed25519 key pair for signing sessions (`audit-signing.key`, `.pub`).
     Keygen {
@@ -138,6 +149,7 @@ pub fn run(command: AuditCommand) -> Result<ExitCode> {
                 None => Ok(ExitCode::SUCCESS),
             }
         }
+        AuditCommand::Export { file, rerun } => export(&file, &rerun),
         AuditCommand::Keygen { out } => {
             let files = audit_logs::generate_keypair(&out)?;
             print_json(&serde_json::json!({
@@ -153,4 +165,34 @@ pub fn run(command: AuditCommand) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
     }
+}
+
+#[cfg(feature = "rerun")]
+fn export(file: &std::path::Path, out: &std::path::Path) -> Result<ExitCode> {
+    let report = audit_logs::rerun_export::export_rrd(file, out)?;
+    print_json(&report)?;
+    eprintln!(
+        "exported {} of {} records to {} ({} bytes) in {:.2} s{}",
+        report.records_exported,
+        report.records_read,
+        out.display(),
+        report.rrd_bytes,
+        report.elapsed_s,
+        report
+            .read_problem
+            .as_ref()
+            .map_or(String::new(), |p| format!("; readable part only: {p}"))
+    );
+    Ok(if report.complete_file {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(EXIT_INCOMPLETE)
+    })
+}
+
+#[cfg(not(feature = "rerun"))]
+fn export(_file: &std::path::Path, _out: &std::path::Path) -> Result<ExitCode> {
+    anyhow::bail!(
+        "this usvla build lacks the `rerun` feature: rebuild with `cargo build --release -p supervisor --features rerun`"
+    )
 }
