@@ -2,7 +2,7 @@
 //! answer (DESIGN.md section 3), except in lock-step, where a chunk is due a fixed number of
 //! ticks after its observation so that a run is reproducible.
 
-use policy_api::{ActionChunk, Observation, Policy, PolicyError, PolicyInfo};
+use policy_api::{ActionChunk, Observation, PluginOutputLine, Policy, PolicyError, PolicyInfo};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TryRecvError, sync_channel};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -16,6 +16,8 @@ pub struct InferenceReply {
     pub result: Result<Option<ActionChunk>, PolicyError>,
     /// Wall time the policy took, s.
     pub wall_s: f64,
+    /// What the plugin printed since the previous reply (process plugins), for the audit log.
+    pub output: Vec<PluginOutputLine>,
 }
 
 enum Job {
@@ -54,6 +56,7 @@ pub struct InferenceWorker {
     requests: Option<SyncSender<Job>>,
     replies: Receiver<InferenceReply>,
     pending: Option<Pending>,
+    pending_output: Vec<PluginOutputLine>,
     thread: Option<JoinHandle<()>>,
 }
 
@@ -79,6 +82,7 @@ impl InferenceWorker {
                         observation_tick,
                         result,
                         wall_s: start.elapsed().as_secs_f64(),
+                        output: policy.drain_output(),
                     };
                     if reply_tx.send(reply).is_err() {
                         break;
@@ -91,6 +95,7 @@ impl InferenceWorker {
             requests: Some(request_tx),
             replies: reply_rx,
             pending: None,
+            pending_output: Vec::new(),
             thread: Some(thread),
         })
     }
@@ -98,6 +103,11 @@ impl InferenceWorker {
     /// The policy's identity and action layout.
     pub fn info(&self) -> &PolicyInfo {
         &self.info
+    }
+
+    /// Plugin output that arrived with a reset (inference replies carry their own).
+    pub fn take_output(&mut self) -> Vec<PluginOutputLine> {
+        std::mem::take(&mut self.pending_output)
     }
 
     /// The request in flight, if any.
@@ -132,7 +142,10 @@ impl InferenceWorker {
         tx.try_send(Job::Reset)
             .map_err(|_| InferenceError::Stopped)?;
         match self.replies.recv_timeout(timeout) {
-            Ok(reply) => Ok(reply.result.map(|_| ())),
+            Ok(reply) => {
+                self.pending_output.extend(reply.output);
+                Ok(reply.result.map(|_| ()))
+            }
             Err(RecvTimeoutError::Timeout) => Err(InferenceError::Timeout),
             Err(RecvTimeoutError::Disconnected) => Err(InferenceError::Stopped),
         }

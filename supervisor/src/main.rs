@@ -34,7 +34,7 @@ enum Command {
     Sim(commands::sim::SimCommand),
     /// The UR7e digital twin.
     Twin(commands::twin::TwinArgs),
-    /// Audit logs: verify, replay, recover, summary, keygen.
+    /// Audit logs: verify, replay, recover, summary, export, keygen.
     #[command(subcommand)]
     Audit(commands::audit::AuditCommand),
 }

@@ -385,6 +385,31 @@ impl Run {
         }
     }
 
+    /// Logs what the policy plugin printed, with a line for any output its buffer dropped.
+    fn log_plugin_output(&mut self, mut lines: Vec<policy_api::PluginOutputLine>) {
+        let mut all = self.worker.take_output();
+        all.append(&mut lines);
+        let plugin = self.worker.info().name.clone();
+        let t = self.now_ns();
+        for l in all {
+            if l.dropped_before > 0 {
+                self.log(LogLine::plugin_output_dropped(
+                    t,
+                    &plugin,
+                    l.dropped_before,
+                    l.seq,
+                ));
+            }
+            self.log(LogLine::plugin_output(
+                t,
+                &plugin,
+                l.stream.name(),
+                l.seq,
+                &l.text,
+            ));
+        }
+    }
+
     fn log_text(&mut self, level: u8, message: String) {
         tracing::info!(%message, "session");
         let line = LogLine {
@@ -642,6 +667,7 @@ impl Run {
             ))
             .map_err(|e| format!("policy: {e}"))?
             .ok_or("policy did not answer the health check in time")?;
+        self.log_plugin_output(reply.output);
         let chunk = reply
             .result
             .map_err(|e| format!("policy health check: {e}"))?
@@ -1313,6 +1339,7 @@ impl Run {
             }
         };
         self.samples.inference.push(reply.wall_s);
+        self.log_plugin_output(reply.output);
         match reply.result {
             Ok(Some(chunk)) => self.accept_chunk(chunk, r),
             Ok(None) => {}

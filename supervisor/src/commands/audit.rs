@@ -71,11 +71,6 @@ pub enum AuditCommand {
     },
 }
 
-fn print_json(value: &impl serde::Serialize) -> Result<()> {
-    println!("{}", serde_json::to_string_pretty(value)?);
-    Ok(())
-}
-
 /// Runs one audit command.
 pub fn run(command: AuditCommand) -> Result<ExitCode> {
     match command {
@@ -94,13 +89,13 @@ pub fn run(command: AuditCommand) -> Result<ExitCode> {
                 ..Default::default()
             };
             let report = audit_logs::verify(&file, &options)?;
-            print_json(&report)?;
+            super::print_json(&report)?;
             eprintln!("{}", report.message);
             Ok(ExitCode::from(report.status.exit_code() as u8))
         }
         AuditCommand::Replay { file } => {
             let report = audit_logs::replay(&file)?;
-            print_json(&report)?;
+            super::print_json(&report)?;
             eprintln!(
                 "replayed {} tick and {} chunk decisions: {} identical, {} mismatched, {} unreplayable, {} without a filter run",
                 report.ticks_replayed,
@@ -114,7 +109,7 @@ pub fn run(command: AuditCommand) -> Result<ExitCode> {
         }
         AuditCommand::Recover { file, out } => {
             let report = audit_logs::recover(&file, &out)?;
-            print_json(&report)?;
+            super::print_json(&report)?;
             let cut = report.reason != "complete";
             eprintln!(
                 "recovered {} records into {}{}",
@@ -140,7 +135,7 @@ pub fn run(command: AuditCommand) -> Result<ExitCode> {
         }
         AuditCommand::Summary { file } => {
             let summary = audit_logs::summarise(&file)?;
-            print_json(&summary)?;
+            super::print_json(&summary)?;
             match &summary.read_problem {
                 Some(p) => {
                     eprintln!("summary of the readable part only: {p}");
@@ -152,7 +147,7 @@ pub fn run(command: AuditCommand) -> Result<ExitCode> {
         AuditCommand::Export { file, rerun } => export(&file, &rerun),
         AuditCommand::Keygen { out } => {
             let files = audit_logs::generate_keypair(&out)?;
-            print_json(&serde_json::json!({
+            super::print_json(&serde_json::json!({
                 "secret_key": files.secret.display().to_string(),
                 "public_key_file": files.public.display().to_string(),
                 "public_key": files.public_hex,
@@ -167,10 +162,11 @@ pub fn run(command: AuditCommand) -> Result<ExitCode> {
     }
 }
 
+/// Exports a session as a Rerun recording (`usvla audit export`, `usvla demo --rerun`).
 #[cfg(feature = "rerun")]
-fn export(file: &std::path::Path, out: &std::path::Path) -> Result<ExitCode> {
+pub fn export(file: &std::path::Path, out: &std::path::Path) -> Result<ExitCode> {
     let report = audit_logs::rerun_export::export_rrd(file, out)?;
-    print_json(&report)?;
+    super::print_json(&report)?;
     eprintln!(
         "exported {} of {} records to {} ({} bytes) in {:.2} s{}",
         report.records_exported,
@@ -190,8 +186,9 @@ fn export(file: &std::path::Path, out: &std::path::Path) -> Result<ExitCode> {
     })
 }
 
+/// Without the `rerun` feature: a one-line error.
 #[cfg(not(feature = "rerun"))]
-fn export(_file: &std::path::Path, _out: &std::path::Path) -> Result<ExitCode> {
+pub fn export(_file: &std::path::Path, _out: &std::path::Path) -> Result<ExitCode> {
     anyhow::bail!(
         "this usvla build lacks the `rerun` feature: rebuild with `cargo build --release -p supervisor --features rerun`"
     )

@@ -49,10 +49,13 @@ pub struct DemoArgs {
 
 /// Runs the demo session.
 pub fn run(args: &DemoArgs) -> anyhow::Result<ExitCode> {
-    anyhow::ensure!(
-        args.rerun.is_none(),
-        "--rerun needs a build with the `rerun` feature"
-    );
+    if let Some(rrd) = &args.rerun {
+        anyhow::ensure!(
+            cfg!(feature = "rerun"),
+            "--rerun needs a build with the `rerun` feature: cargo build --release -p supervisor --features rerun"
+        );
+        anyhow::ensure!(!rrd.exists(), "{} exists: choose a new file", rrd.display());
+    }
     let mut config = SessionConfig::default();
     config.task.task = args.task;
     config.task.start_pose = args.start_pose;
@@ -99,6 +102,10 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<ExitCode> {
             format!("VERIFY FAILED: {:?}", verified.status)
         }
     );
+    if let Some(rrd) = &args.rerun {
+        crate::commands::audit::export(&audit_path, rrd)?;
+        println!("  rerun recording      {}", rrd.display());
+    }
     println!(
         "  check it yourself    usvla audit verify {0} && usvla audit replay {0}",
         audit_path.display()

@@ -104,7 +104,7 @@ pub fn run(args: PolicyArgs) -> Result<()> {
                 chunk_length,
                 repeat.max(1),
             )?;
-            print_json(&report)?;
+            super::print_json(&report)?;
             if report["ok"] != Json::Bool(true) {
                 bail!("policy check failed: {}", first_failure(&report));
             }
@@ -149,20 +149,6 @@ pub fn policy_from_spec(spec: &str) -> Result<Box<dyn Policy>> {
              manifest:FILE, openpi://HOST:PORT, openpi+wss://HOST:PORT, ws://... or wss://..."
         ),
         Err(e) => Err(anyhow!("{e}")),
-    }
-}
-
-/// Writes a JSON report to stdout; a closed pipe (`| head`) is not an error.
-fn print_json(report: &Json) -> Result<()> {
-    use std::io::Write;
-    let mut out = std::io::stdout().lock();
-    let written = serde_json::to_writer_pretty(&mut out, report)
-        .map_err(std::io::Error::from)
-        .and_then(|()| writeln!(out))
-        .and_then(|()| out.flush());
-    match written {
-        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
-        other => other.context("cannot write the report"),
     }
 }
 

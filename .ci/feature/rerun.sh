@@ -2,6 +2,9 @@
 # Peer test: the `rerun` command of the PyPI `rerun-sdk` package loads and verifies the `.rrd`
 # that `usvla audit export --rerun` writes from a session (full-size images), and shows what
 # Rerun's own MCAP importer makes of the session file itself.
+#
+# Not part of `.ci/run` yet: the `rerun` feature's clean build takes over 90 minutes on this
+# two-core machine, beyond the CI limit. Run it by hand: `bash .ci/feature/rerun.sh`.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-target}"
