@@ -41,6 +41,8 @@ use std::time::{Duration, Instant};
 
 /// Longest wall-clock wait for the next robot state before the session calls it lost, s.
 const STATE_WAIT_S: f64 = 2.0;
+/// Longest approach or contact descent, s (retract: half of it).
+const SCRIPTED_STATE_LIMIT_S: f64 = 40.0;
 /// Safe stops after which an acknowledgement ends the session instead of retracting (a retract
 /// that faults again needs the operator's hands, not another automatic try).
 const MAX_SAFE_STOPS: u64 = 2;
@@ -1107,6 +1109,18 @@ impl Run {
     fn advance(&mut self, r: &Reading) {
         let now = r.robot.timestamp_s;
         let since = now - self.state_since_s;
+        // A scripted motion that the filter keeps from finishing (its constraints bind the
+        // whole way) must not run forever: it becomes a fault for the operator.
+        if let Some(limit) = scripted_time_limit_s(self.state)
+            && since > limit
+        {
+            let message = format!(
+                "{} did not complete within {limit} s of robot time",
+                self.state.name()
+            );
+            self.fault("supervisor", "state_timeout", message);
+            return;
+        }
         match self.state {
             SupervisorState::Approach => {
                 if let Some((commanded, _)) = self.commanded
@@ -1641,6 +1655,16 @@ fn spawn_recorder(
             }
         })?;
     Ok((rx, handle))
+}
+
+/// Longest robot time a scripted state may take, s (none for the scan and hold, which have
+/// their own limits).
+fn scripted_time_limit_s(state: SupervisorState) -> Option<f64> {
+    match state {
+        SupervisorState::Approach | SupervisorState::Contact => Some(SCRIPTED_STATE_LIMIT_S),
+        SupervisorState::Retract => Some(SCRIPTED_STATE_LIMIT_S / 2.0),
+        _ => None,
+    }
 }
 
 fn fault_code(f: &hw_ur7e::Fault) -> &'static str {
