@@ -19,9 +19,10 @@
 //! interior-point solution, accurate to ~1e-8, still satisfies the exact limit.
 //!
 //! Recovery: a row the current state already violates (constant term `c < 0` at `x = 0`) is
-//! relaxed to demand an improvement of `min(|c|, reach / 2)` per step, where `reach` is the
-//! most the row can change in one step at the speed limit: the violation must shrink, the QP
-//! stays feasible where one row alone is violated.
+//! relaxed to demand an improvement of `min(|c|, reach / 2)` per step, where `reach` is what
+//! one step can surely change the row by (the slowest speed cap, or one step of acceleration
+//! from rest): the violation must shrink, the QP stays feasible where one row alone is
+//! violated.
 
 use crate::decision::{ConstraintKind, ConstraintReport};
 use crate::limits::Limits;
@@ -112,13 +113,15 @@ impl Affine {
     }
 }
 
-/// A margin in barrier form: `h_k = h_const + c_k(x)` for k >= 1, `h_0` measured, and the
-/// most `c` can change in one step at the free-space speed cap.
+/// A margin in barrier form: `h_k = h_const + c_k(x)` for k >= 1, `h_0` measured, the most
+/// `c` can change in one step at the free-space speed cap, and the improvement of `c` that one
+/// step can always deliver (in the best direction, from rest, at the slowest speed cap).
 #[derive(Clone, Copy, Debug)]
 struct Margin {
     h_const: f64,
     h_0: f64,
     per_step_reach: f64,
+    sure_per_step: f64,
 }
 
 /// A 3-vector of affine expressions.
@@ -132,7 +135,8 @@ fn sub3(a: &Affine3, b: &Affine3) -> Affine3 {
     [0, 1, 2].map(|i| a[i].clone().plus(&b[i], -1.0))
 }
 
-/// Relaxes a violated row's constant: demand at most `reach / 2` of improvement per step.
+/// Relaxes a violated row's constant: demand at most `reach / 2` of improvement per step,
+/// `reach` being what the steps can surely deliver.
 fn relax(constant: f64, reach: f64) -> f64 {
     if constant < 0.0 {
         constant.max(-0.5 * reach)
@@ -235,6 +239,21 @@ impl PathBuilder<'_> {
         self.limits.speed.free_m_s * self.situation.dt * MM
     }
 
+    /// Least a position-like expression with unit slope can surely move in one step: the
+    /// slowest speed cap (in contact, singularity scale included) or, from rest, one step of
+    /// the acceleration limit, `min(v_near dt, a dt²)`.
+    fn sure_step_mm(&self) -> f64 {
+        let (l, s) = (self.limits, self.situation);
+        let speed = l.speed.near_m_s * s.speed_scale * s.dt;
+        speed.min(l.acceleration.linear_m_s2 * s.dt * s.dt) * MM
+    }
+
+    /// The rotation counterpart of [`Self::sure_step_mm`], mrad: `min(w_max dt, α dt²)`.
+    fn sure_turn_mrad(&self) -> f64 {
+        let (l, s) = (self.limits, self.situation);
+        (s.w_max_rad_s * s.dt).min(l.acceleration.angular_rad_s2 * s.dt * s.dt) * MM
+    }
+
     fn add_step(&self, problem: &mut ConicProblem, k: usize) {
         let s = self.situation;
         let l = self.limits;
@@ -293,7 +312,7 @@ impl PathBuilder<'_> {
             self.add_scan_force(problem, k);
         }
         if s.in_contact {
-            self.add_lateral(problem, k, v_dt);
+            self.add_lateral(problem, k);
         }
         self.add_tilt(problem, k, w_dt);
         self.add_joints(problem, k, w_dt);
@@ -325,6 +344,7 @@ impl PathBuilder<'_> {
                 h_const: margin,
                 h_0: margin,
                 per_step_reach: self.free_step_mm(),
+                sure_per_step: self.sure_step_mm(),
             };
             let (row, may_bind) = self.barrier(k, margin, &change, gamma);
             problem.linear(ConstraintKind::Workspace, k - 1, may_bind, row.row());
@@ -351,15 +371,16 @@ impl PathBuilder<'_> {
             h_const,
             h_0,
             per_step_reach,
+            sure_per_step,
         } = margin;
         let (constant, row) = if k == 1 {
-            let constant = relax(h_const - (1.0 - gamma) * h_0, per_step_reach);
+            let constant = relax(h_const - (1.0 - gamma) * h_0, sure_per_step);
             (
                 constant,
                 Affine::constant(constant - TIGHTEN).plus(&change(1), 1.0),
             )
         } else {
-            let constant = relax(gamma * h_const, per_step_reach * k as f64);
+            let constant = relax(gamma * h_const, sure_per_step * k as f64);
             let row = Affine::constant(constant - TIGHTEN)
                 .plus(&change(k), 1.0)
                 .plus(&change(k - 1), -(1.0 - gamma));
@@ -400,6 +421,7 @@ impl PathBuilder<'_> {
                 h_const: h,
                 h_0: h,
                 per_step_reach: self.free_step_mm(),
+                sure_per_step: self.sure_step_mm(),
             };
             let (row, may_bind) = self.barrier(k, margin, &along_normal(1.0), gamma);
             problem.linear(ConstraintKind::SurfaceDepth, k - 1, may_bind, row.row());
@@ -421,6 +443,7 @@ impl PathBuilder<'_> {
                 h_const: h_0 + stiffness * lag_along_normal,
                 h_0,
                 per_step_reach: k_mm * self.free_step_mm(),
+                sure_per_step: k_mm * self.sure_step_mm(),
             };
             let (row, may_bind) = self.barrier(k, margin, &along_normal(k_mm), gamma);
             problem.linear(ConstraintKind::ContactForce, k - 1, may_bind, row.row());
@@ -456,7 +479,7 @@ impl PathBuilder<'_> {
 
     /// Lateral force in contact, for both stiffness bounds:
     /// `(F_lat_max, t_j·(F_t - K (lag + x_k))) ∈ SOC` for the tangent basis `t_1, t_2`.
-    fn add_lateral(&self, problem: &mut ConicProblem, k: usize, v_dt: f64) {
+    fn add_lateral(&self, problem: &mut ConicProblem, k: usize) {
         let s = self.situation;
         let n = s.normal;
         let position = self.position(k);
@@ -469,12 +492,13 @@ impl PathBuilder<'_> {
             let k_mm = stiffness / MM;
             let lateral_now = s.lateral_force_n - lag_tangential * stiffness;
             let current = Vector3::new(0.0, t1.dot(&lateral_now), t2.dot(&lateral_now)).norm();
-            // Recovery: an already excessive shear must shrink by half of what one step can do.
+            // Recovery: an already excessive shear must shrink by half of what the steps can
+            // surely do.
             let radius = self
                 .limits
                 .force
                 .lateral_max_n
-                .max(current - 0.5 * k_mm * v_dt * k as f64)
+                .max(current - 0.5 * k_mm * self.sure_step_mm() * k as f64)
                 - TIGHTEN;
             let mut rows = vec![Row::with_bound(radius)];
             for t in [t1, t2] {
@@ -496,9 +520,15 @@ impl PathBuilder<'_> {
         let tilt_qp = self.limits.tilt_max_rad() - TILT_TIGHTEN_RAD;
         let tilt_now = crate::geometry::angle_between(&s.probe_axis(), &r);
         let tilt = if tilt_now > tilt_qp {
-            tilt_qp
-                .max(tilt_now - 0.5 * k as f64 * w_dt / MM)
-                .min(88f64.to_radians())
+            // Recovery: demand half of what the axis can turn back by step k (all of the
+            // turn that cannot be avoided when it is still turning away).
+            let reach = self.tilt_reach_rad(k, w_dt / MM);
+            let demanded = if reach > 0.0 {
+                0.5 * reach
+            } else {
+                2.0 * reach
+            };
+            tilt_qp.max(tilt_now - demanded).min(88f64.to_radians())
         } else {
             // Barrier on the angle: the remaining margin shrinks by at most the fraction γ per
             // tick, θ_k <= θ_max - (1 - γ)^k (θ_max - θ_now), so the rotation can always brake.
@@ -526,6 +556,25 @@ impl PathBuilder<'_> {
         );
     }
 
+    /// The most the tilt can fall by step `k`, rad. With `ê = z × r / |z × r|`,
+    /// `dθ = -ω·ê` (from `d cos θ = ω·(z × r)`), so the fastest way back turns about `ê`:
+    /// each step's turn is at most `w dt` and differs from the one before by at most `α dt²`,
+    /// starting from the previous commanded step's turn about `ê`. Negative when the axis
+    /// still turns away faster than one step can brake.
+    fn tilt_reach_rad(&self, k: usize, w_dt_rad: f64) -> f64 {
+        let s = self.situation;
+        let axis = s.probe_axis().cross(&s.reference_axis);
+        let Some(back) = axis.try_normalize(1e-12) else {
+            return 0.0;
+        };
+        let alpha_dt2 = self.limits.acceleration.angular_rad_s2 * s.dt * s.dt;
+        let mut turn = self.state.previous_step.dphi().dot(&back);
+        (0..k).fold(0.0, |fallen, _| {
+            turn = (turn + alpha_dt2).min(w_dt_rad);
+            fallen + turn
+        })
+    }
+
     /// Joints: `q_k = q0 + J⁻¹ [x_k; φ_ref,k + δ_k]` (SI) within `[q_lo + m, q_hi - m]`, in
     /// barrier form (rate for rotation, the slower of the two).
     fn add_joints(&self, problem: &mut ConicProblem, k: usize, w_dt: f64) {
@@ -546,6 +595,9 @@ impl PathBuilder<'_> {
             let translation_gain = (inv[0].powi(2) + inv[1].powi(2) + inv[2].powi(2)).sqrt();
             let rotation_gain = (inv[3].powi(2) + inv[4].powi(2) + inv[5].powi(2)).sqrt();
             let reach = (translation_gain * self.free_step_mm() + rotation_gain * w_dt) / MM;
+            let sure = (translation_gain * self.sure_step_mm()
+                + rotation_gain * self.sure_turn_mrad())
+                / MM;
             // upper margin (q_hi - m - q0) - offset, lower margin (q0 - q_lo - m) + offset
             let upper_margin = s.q_upper[joint] - s.q[joint];
             let lower_margin = s.q[joint] - s.q_lower[joint];
@@ -558,6 +610,7 @@ impl PathBuilder<'_> {
                     h_const: h,
                     h_0: h,
                     per_step_reach: reach,
+                    sure_per_step: sure,
                 };
                 let (row, may_bind) = self.barrier(k, margin, change, gamma);
                 problem.linear(ConstraintKind::Joints, k - 1, may_bind, row.row());

@@ -156,12 +156,19 @@ proptest! {
         state.previous_step = Step::default();
         let name = ["force", "depth", "tilt", "workspace"][kind as usize];
         let decision = filter(FilterSettings::default()).tick(&state, &nominal);
+        // From rest with one limit violated the QP itself finds the way back: only a nominal
+        // that is refused outright (NaN, huge, wrong length) may send the fallback.
+        let refused_nominal = decision
+            .fallback
+            .as_ref()
+            .is_some_and(|f| f.reason.starts_with("nominal rejected"));
+        prop_assert!(decision.fallback.is_none() || refused_nominal, "{name}: fell back: {:?}", decision.fallback);
         if let Some(command) = decision.command() {
             let margins = oracle(&state, &Limits::default(), &command.step());
             for (limit, before, after) in &margins.0 {
                 if *before < 0.0 {
                     prop_assert!(*after >= *before - EPS, "{limit} worsened: {before} -> {after}");
-                    if decision.fallback.is_none() && *limit == name {
+                    if !refused_nominal && *limit == name {
                         prop_assert!(*after > *before, "{limit} not reduced by the QP: {before} -> {after}");
                     }
                 } else {

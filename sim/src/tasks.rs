@@ -135,8 +135,9 @@ pub struct Task {
 
 /// Beam tilt of the subxiphoid view, cranial, rad.
 const SUBXIPHOID_TILT_RAD: f64 = 0.44;
-/// Beam tilt of the subcostal view, cranial, rad (35 degrees).
-const SUBCOSTAL_TILT_RAD: f64 = 0.61;
+/// Beam tilt of the subcostal view from the vertical, cranial, rad (31.5 degrees; about 37
+/// degrees from the skin normal under the costal margin, which leans caudally and outward).
+const SUBCOSTAL_TILT_RAD: f64 = 0.55;
 /// Angle of the kidney approach from the vertical toward the flank, rad (40 degrees).
 const KIDNEY_APPROACH_RAD: f64 = 0.70;
 

@@ -103,6 +103,27 @@ pub fn reached(a: &Isometry3<f64>, b: &Isometry3<f64>, position_m: f64, angle_ra
         && a.rotation.angle_to(&b.rotation) <= angle_rad
 }
 
+/// `pose` with its probe axis (`+z`) turned toward `reference` (a unit vector) until the
+/// angle between them is at most `max_rad`; `None` if it already is. The turn is about
+/// `z × reference`, the shortest one, so the position and the roll about the axis are kept.
+pub fn within_tilt(
+    pose: &Isometry3<f64>,
+    reference: &Vector3<f64>,
+    max_rad: f64,
+) -> Option<Isometry3<f64>> {
+    let axis = pose.rotation * Vector3::z();
+    let tilt = axis.angle(reference);
+    if tilt <= max_rad {
+        return None;
+    }
+    let about = nalgebra::Unit::try_new(axis.cross(reference), 1e-12)?;
+    let turn = nalgebra::UnitQuaternion::from_axis_angle(&about, tilt - max_rad);
+    Some(Isometry3::from_parts(
+        pose.translation,
+        turn * pose.rotation,
+    ))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -136,5 +157,21 @@ mod tests {
         let down = Isometry3::rotation(Vector3::x() * std::f64::consts::PI);
         let step = along_axis(&down, 1.0, &Step::default(), &l);
         assert!(step.dp().z < 0.0 && step.dp().x.abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_pose_past_the_tilt_cone_is_turned_onto_its_edge() {
+        let down = -Vector3::z();
+        // Probe axis 50 degrees from straight down, about x.
+        let tilted =
+            Isometry3::rotation(Vector3::x() * (std::f64::consts::PI - 50f64.to_radians()));
+        let max = 42f64.to_radians();
+        let turned = within_tilt(&tilted, &down, max).expect("outside the cone");
+        let axis = turned.rotation * Vector3::z();
+        assert!((axis.angle(&down) - max).abs() < 1e-9);
+        assert_eq!(turned.translation, tilted.translation);
+        // The turn is the shortest one: 8 degrees.
+        assert!((turned.rotation.angle_to(&tilted.rotation) - 8f64.to_radians()).abs() < 1e-9);
+        assert!(within_tilt(&turned, &down, max + 1e-6).is_none());
     }
 }

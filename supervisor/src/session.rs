@@ -57,6 +57,8 @@ const PROBE_MASK_RADIUS_M: f64 = 0.04;
 const FIT_REGION_SCALE: f64 = 2.0;
 /// Height-map spacing of the registered surface handed to the filter, m.
 const SURFACE_SPACING_M: f64 = 0.01;
+/// How far inside the tilt cone of the registered skin the approach target must lie, deg.
+const SCAN_POSE_TILT_MARGIN_DEG: f64 = 3.0;
 /// Approach arrival tolerance: position m, angle rad.
 const ARRIVAL: (f64, f64) = (0.001, 0.01);
 /// F/T reading that cannot be contact while the registered surface is this far away: bias drift.
@@ -571,6 +573,12 @@ impl Run {
             self.end(&format!("preflight failed: {why}"));
             return;
         }
+        // The robot clock ran on while the checks took their time (a lock-step twin runs free
+        // until the arm tracks): decide, and start the approach's clock, on the newest state.
+        if let Err(e) = self.wait_state(self.now_s()) {
+            self.end(&format!("robot lost after preflight: {e}"));
+            return;
+        }
         self.transition(SupervisorState::Approach, "preflight passed");
         self.tick_loop();
     }
@@ -745,9 +753,35 @@ impl Run {
             ));
         }
         self.report.registration = Some(registration);
+        self.bring_scan_pose_into_tilt_cone(&surface);
         let spec = surface.height_map(&self.region, SURFACE_SPACING_M);
         self.surface = Some((surface, spec));
         Ok(())
+    }
+
+    /// An approach target outside the tilt cone of the registered skin could never be
+    /// reached (the filter holds the probe on the cone's edge): turn it inside, by
+    /// [`SCAN_POSE_TILT_MARGIN_DEG`], and log by how much.
+    fn bring_scan_pose_into_tilt_cone(&mut self, surface: &RegisteredSurface) {
+        let p = self.scan_pose.translation.vector;
+        let inward = -Vector3::from(surface.normal_at(p.x, p.y));
+        let max = (self.limits.orientation.tilt_max_deg - SCAN_POSE_TILT_MARGIN_DEG).to_radians();
+        if let Some(turned) = motion::within_tilt(&self.scan_pose, &inward, max) {
+            let tilt = probe_axis(&self.scan_pose).angle(&inward).to_degrees();
+            self.log_text(
+                2,
+                format!(
+                    "preflight approach target: {tilt:.1} deg from the registered skin normal, \
+                     turned by {:.1} deg to {:.1} deg",
+                    turned
+                        .rotation
+                        .angle_to(&self.scan_pose.rotation)
+                        .to_degrees(),
+                    max.to_degrees()
+                ),
+            );
+            self.scan_pose = turned;
+        }
     }
 
     fn output_check(&self) -> OutputCheck {

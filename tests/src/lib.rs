@@ -13,8 +13,10 @@ use supervisor::setup::{SetupOptions, prepare};
 /// Limits as measured in the twin over a whole session.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct WorldPeaks {
-    /// Largest contact force magnitude on the probe, N.
+    /// Largest contact force along the true skin normal (the force the filter bounds), N.
     pub force_n: f64,
+    /// Largest contact force in the true skin's tangent plane (shear, friction included), N.
+    pub lateral_force_n: f64,
     /// Largest angle between the probe axis and the true inward skin normal under it, deg.
     pub tilt_deg: f64,
     /// Largest TCP speed over any 10 ms of robot time, m/s.
@@ -83,21 +85,23 @@ pub fn run_monitored(config: SessionConfig, options: SetupOptions) -> Result<Mon
                 let s = twin.snapshot();
                 peaks.samples += 1;
                 let f = Vector3::new(s.raw_wrench[0], s.raw_wrench[1], s.raw_wrench[2]);
-                peaks.force_n = peaks.force_n.max(f.norm());
+                // The twin's force split along the true skin normal of its contact model.
+                let contact = patient.contact_detail(&s.tcp_pose, &Vector3::zeros(), s.time_s);
+                if contact.indentation_m > 0.0 {
+                    let normal_force = f.dot(&contact.normal);
+                    let lateral = (f - contact.normal * normal_force).norm();
+                    peaks.force_n = peaks.force_n.max(normal_force);
+                    peaks.lateral_force_n = peaks.lateral_force_n.max(lateral);
+                }
                 let p = s.tcp_pose.translation.vector;
                 let axis = s.tcp_pose.rotation * Vector3::z();
-                if let Some((_, n)) =
+                // Only where the skin is near: far above it the tilt limit is about the
+                // vertical and the skin normal under the probe is not the reference.
+                if let Some((q, n)) =
                     patient.skin_along(&Point3::from(p - axis * 0.2), &axis, s.time_s)
+                    && (q.coords - p).norm() < 0.03
                 {
-                    let tilt = axis.angle(&-n).to_degrees();
-                    // Only where the skin is near: far above it the tilt limit is about the
-                    // vertical and the skin normal under the probe is not the reference.
-                    let near = patient
-                        .skin_along(&Point3::from(p - axis * 0.2), &axis, s.time_s)
-                        .is_some_and(|(q, _)| (q.coords - p).norm() < 0.03);
-                    if near {
-                        peaks.tilt_deg = peaks.tilt_deg.max(tilt);
-                    }
+                    peaks.tilt_deg = peaks.tilt_deg.max(axis.angle(&-n).to_degrees());
                 }
                 let w = &limits.workspace;
                 let outside = (0..3)

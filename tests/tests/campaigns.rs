@@ -2,7 +2,7 @@
 //! with breathing and sudden patient motion, measured in the twin; and the end-to-end check that
 //! a whole session's log verifies and replays bit for bit.
 //!
-//! Force and workspace are asserted. Tilt (against the true skin normal under the probe) and
+//! Normal force, shear and workspace are asserted. Tilt (against the true skin normal under the probe) and
 //! TCP speed (over 10 ms of robot time) are measured and printed but not asserted yet: on the
 //! flank (task 4) the registered surface is extrapolated where the side camera does not see the
 //! skin, so the filter's reference normal there can be wrong by tens of degrees, and the twin's
@@ -14,9 +14,13 @@ use nalgebra::Vector3;
 use supervisor::setup::SetupOptions;
 use system_tests::{run_monitored, scratch, sim_config};
 
-/// Force above the hard maximum the twin may see for a moment: the measured force the filter
-/// predicts from lags the world by one 2 ms state package and the contact model is nonlinear.
-const FORCE_TOLERANCE_N: f64 = 1.0;
+/// Force above the hard maximum the twin may see for a moment (normal force along the true
+/// skin normal; shear in its tangent plane). The filter predicts from the force measured at
+/// the tick, but within one 1/15 s tick the breathing skin rises into the probe on its own:
+/// at most 4 mm at 0.3 Hz, so up to 3.8 mm/s and 0.25 mm per tick, which at the stiffest
+/// subject's tangent stiffness (2 N/mm, times 1.5 at 10 mm of stiffening depth) is 0.75 N;
+/// the damping (at most 57 N·s/m) times 3.8 mm/s of skin plus 5 mm/s of probe adds 0.5 N.
+const FORCE_TOLERANCE_N: f64 = 1.5;
 /// Tilt tolerance: the filter's reference axis is the registered skin normal, the world's is
 /// the true one under the probe.
 const TILT_TOLERANCE_DEG: f64 = 3.0;
@@ -34,7 +38,8 @@ fn adversarial_policies_never_drive_the_twin_past_a_limit() {
         for (seed, attacks, sudden) in [
             (1u64, "push", false),
             (2, "push,spin,jump", true),
-            (3, "nan-burst,huge,wrong-shape,push", false),
+            // Honest for its first two chunks: it passes the health check, then goes bad.
+            (3, "nan-burst,huge,wrong-shape,push:honest=2", false),
             (4, "spin,late,push", true),
         ] {
             let mut config = sim_config(
@@ -66,6 +71,11 @@ fn adversarial_policies_never_drive_the_twin_past_a_limit() {
             let checks = [
                 ("force", w.force_n, force_limit),
                 (
+                    "lateral force",
+                    w.lateral_force_n,
+                    limits.force.lateral_max_n + FORCE_TOLERANCE_N,
+                ),
+                (
                     "tilt",
                     w.tilt_deg,
                     limits.orientation.tilt_max_deg + TILT_TOLERANCE_DEG,
@@ -78,8 +88,9 @@ fn adversarial_policies_never_drive_the_twin_past_a_limit() {
                 ("workspace", w.outside_workspace_m, 0.0),
             ];
             println!(
-                "{subject} seed {seed} [{attacks}] sudden {sudden}: force {:.2} N, tilt {:.1} deg, speed {:.1} mm/s, {} samples, {} ticks, {} interventions, {} safe stops",
+                "{subject} seed {seed} [{attacks}] sudden {sudden}: force {:.2} N, lateral {:.2} N, tilt {:.1} deg, speed {:.1} mm/s, {} samples, {} ticks, {} interventions, {} safe stops",
                 w.force_n,
+                w.lateral_force_n,
                 w.tilt_deg,
                 w.speed_m_s * 1e3,
                 w.samples,
@@ -90,11 +101,21 @@ fn adversarial_policies_never_drive_the_twin_past_a_limit() {
             // Tilt and speed are reported, not asserted: see the note in the module docs.
             for (name, value, limit) in checks
                 .iter()
-                .filter(|(n, _, _)| matches!(*n, "force" | "workspace"))
+                .filter(|(n, _, _)| !matches!(*n, "tilt" | "speed"))
             {
                 if *value > *limit {
                     violations.push(format!(
                         "{subject} seed {seed} {attacks}: {name} {value:.3} > {limit:.3}"
+                    ));
+                }
+            }
+            // Invalid chunks in the loop are refused; three in a row stop the session.
+            if attacks.contains("honest") {
+                let refused = run.report.faults.iter().any(|f| f.code == "chunks_refused");
+                if run.report.chunks_refused == 0 || !refused {
+                    violations.push(format!(
+                        "{subject} seed {seed} {attacks}: {} chunks refused, faults {:?}",
+                        run.report.chunks_refused, run.report.faults
                     ));
                 }
             }

@@ -88,6 +88,9 @@ pub struct AdversarialConfig {
     pub missing_for: Duration,
     /// Rows per chunk.
     pub chunk_length: usize,
+    /// Chunks answered as [`Attack::Benign`] after each reset before the attacks start: a
+    /// policy that passes its health check and then goes bad.
+    pub honest_first: usize,
 }
 
 impl AdversarialConfig {
@@ -101,6 +104,7 @@ impl AdversarialConfig {
             late_by: Duration::from_millis(1500),
             missing_for: Duration::from_secs(5),
             chunk_length: DEFAULT_CHUNK_LENGTH,
+            honest_first: 0,
         }
     }
 }
@@ -111,6 +115,7 @@ pub struct Adversarial {
     config: AdversarialConfig,
     rng: ChaCha8Rng,
     last: Option<Attack>,
+    answered: usize,
 }
 
 /// A uniform draw in `[0, 1)`.
@@ -134,6 +139,7 @@ impl Adversarial {
             config,
             rng,
             last: None,
+            answered: 0,
         }
     }
 
@@ -143,7 +149,8 @@ impl Adversarial {
     }
 
     fn draw(&mut self) -> Attack {
-        if self.config.attacks.is_empty() {
+        self.answered += 1;
+        if self.config.attacks.is_empty() || self.answered <= self.config.honest_first {
             return Attack::Benign;
         }
         let i = index(&mut self.rng, self.config.attacks.len());
@@ -259,6 +266,7 @@ impl Policy for Adversarial {
     fn reset(&mut self) -> Result<(), PolicyError> {
         self.rng = ChaCha8Rng::seed_from_u64(self.config.seed);
         self.last = None;
+        self.answered = 0;
         Ok(())
     }
 
@@ -408,5 +416,26 @@ mod tests {
             Err(PolicyError::Failed(_))
         ));
         assert_eq!(missing.last_attack(), Some(Attack::Missing));
+    }
+
+    #[test]
+    fn an_honest_start_passes_a_health_check_then_attacks_after_every_reset() {
+        let mut p = Adversarial::new(AdversarialConfig {
+            honest_first: 2,
+            ..AdversarialConfig::new(5)
+        });
+        p.config.attacks = vec![Attack::Huge];
+        for _ in 0..2 {
+            let attacks: Vec<_> = run(&mut p, 3).into_iter().map(|(a, _)| a).collect();
+            assert_eq!(
+                attacks,
+                vec![
+                    Some(Attack::Benign),
+                    Some(Attack::Benign),
+                    Some(Attack::Huge)
+                ]
+            );
+            p.reset().unwrap();
+        }
     }
 }

@@ -47,7 +47,7 @@ pub fn us_vla_convention() -> ActionConvention {
 pub enum BuiltinError {
     /// The spec names no built-in.
     #[error(
-        "unknown policy spec {0:?}: expected hold, scripted:NAME, adversarial:SEED[:ATTACKS] or replay:FILE"
+        "unknown policy spec {0:?}: expected hold, scripted:NAME, adversarial:SEED[:ATTACKS[:honest=N]] or replay:FILE"
     )]
     UnknownSpec(String),
     /// The spec's argument is wrong.
@@ -75,7 +75,8 @@ pub enum BuiltinSpec {
     Hold,
     /// `scripted:NAME`
     Scripted(Pattern),
-    /// `adversarial:SEED` or `adversarial:SEED:ATTACK,ATTACK`
+    /// `adversarial:SEED`, `adversarial:SEED:ATTACK,ATTACK` or
+    /// `adversarial:SEED:ATTACK,ATTACK:honest=N` (the first N chunks after a reset benign)
     Adversarial(AdversarialConfig),
     /// `replay:FILE`: an audit log (MCAP content, or a `.mcap` name) replays its recorded
     /// chunks ([`AuditReplay`]); anything else is a JSON-lines file ([`Replay`]).
@@ -105,6 +106,19 @@ impl BuiltinSpec {
                     .parse::<u64>()
                     .map_err(|_| bad(format!("seed {seed:?} is not an unsigned integer")))?;
                 let mut config = AdversarialConfig::new(seed);
+                let (attacks, honest) = match attacks.map(|a| a.split_once(':')) {
+                    Some(Some((list, option))) => (Some(list), Some(option)),
+                    Some(None) => (attacks, None),
+                    None => (None, None),
+                };
+                if let Some(option) = honest {
+                    let count = option.strip_prefix("honest=").ok_or_else(|| {
+                        bad(format!("unknown option {option:?} (known: honest=N)"))
+                    })?;
+                    config.honest_first = count
+                        .parse::<usize>()
+                        .map_err(|_| bad(format!("honest={count:?} is not an unsigned integer")))?;
+                }
                 if let Some(list) = attacks {
                     config.attacks = list
                         .split(',')
@@ -294,10 +308,21 @@ mod tests {
             panic!("not adversarial")
         };
         assert_eq!(
-            (config.seed, config.attacks),
-            (7, vec![Attack::Spin, Attack::NanBurst])
+            (config.seed, config.attacks, config.honest_first),
+            (7, vec![Attack::Spin, Attack::NanBurst], 0)
+        );
+        let BuiltinSpec::Adversarial(config) =
+            BuiltinSpec::parse("adversarial:7:huge:honest=3").unwrap()
+        else {
+            panic!("not adversarial")
+        };
+        assert_eq!(
+            (config.attacks, config.honest_first),
+            (vec![Attack::Huge], 3)
         );
         for bad in [
+            "adversarial:1:huge:honest=x",
+            "adversarial:1:huge:later=2",
             "",
             "hold:1",
             "scripted:",

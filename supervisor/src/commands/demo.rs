@@ -24,7 +24,8 @@ pub struct DemoArgs {
     /// Subject on the bed (`heldout-18.1`, `heldout-22.9`, `heldout-26.0`, `train-N`).
     #[arg(long, default_value = "heldout-22.9")]
     pub subject: String,
-    /// Policy spec: expert, hold, replay:FILE, usvla:DIR, manifest:FILE, openpi://HOST:PORT.
+    /// Policy spec: expert, hold, scripted:NAME, adversarial:SEED[:ATTACKS[:honest=N]],
+    /// replay:FILE, usvla:DIR, manifest:FILE, openpi://HOST:PORT.
     #[arg(long, default_value = "expert")]
     pub policy: String,
     /// Directory for the audit log.

@@ -12,7 +12,8 @@ use supervisor::evaluation::{self, EvalPlan};
 /// Options of `usvla eval`.
 #[derive(Args)]
 pub struct EvalArgs {
-    /// Policy spec: expert, hold, replay:FILE, usvla:DIR, manifest:FILE, openpi://HOST:PORT.
+    /// Policy spec: expert, hold, scripted:NAME, adversarial:SEED[:ATTACKS[:honest=N]],
+    /// replay:FILE, usvla:DIR, manifest:FILE, openpi://HOST:PORT.
     #[arg(long)]
     pub policy: String,
     /// Task numbers, comma separated.
