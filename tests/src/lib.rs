@@ -60,6 +60,20 @@ pub fn sim_config(task: u8, subject: &str, policy: &str, dir: &std::path::Path) 
 
 /// Runs a session on an embedded twin while sampling the twin as fast as it can.
 pub fn run_monitored(config: SessionConfig, options: SetupOptions) -> Result<Monitored, String> {
+    run_monitored_with(config, options, &builtin, &|_, _| {})
+}
+
+/// What a fault campaign does to the world: called with the twin and its robot time at every
+/// sample (cut the cable, bias the F/T sensor, kill the policy's process).
+pub type Injector<'a> = &'a (dyn Fn(&hw_ur7e::Twin, f64) + Sync);
+
+/// [`run_monitored`] with a policy factory of the caller's and an [`Injector`].
+pub fn run_monitored_with(
+    config: SessionConfig,
+    options: SetupOptions,
+    policies: supervisor::setup::PolicyFactory,
+    inject: Injector,
+) -> Result<Monitored, String> {
     let scene = supervisor::scene::Scene::from_config(&config, &hw_ur7e::ProbeTool::default())
         .map_err(|e| e.to_string())?;
     let mut patient = scene.patient.clone();
@@ -68,7 +82,7 @@ pub fn run_monitored(config: SessionConfig, options: SetupOptions) -> Result<Mon
     }
     let prepared = prepare(
         config,
-        &builtin,
+        policies,
         Box::new(ScriptedOperator::new(Some(0.5))),
         &options,
     )
@@ -83,6 +97,7 @@ pub fn run_monitored(config: SessionConfig, options: SetupOptions) -> Result<Mon
             let mut window: Option<(f64, Vector3<f64>)> = None;
             while !done.load(Ordering::Relaxed) {
                 let s = twin.snapshot();
+                inject(&twin, s.time_s);
                 peaks.samples += 1;
                 let f = Vector3::new(s.raw_wrench[0], s.raw_wrench[1], s.raw_wrench[2]);
                 // The twin's force split along the true skin normal of its contact model.

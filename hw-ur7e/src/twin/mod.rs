@@ -400,6 +400,22 @@ impl Twin {
         }
     }
 
+    /// Cuts every RTDE connection, as a pulled network cable would; the twin runs on and
+    /// accepts new connections. For fault campaigns.
+    pub fn cut_rtde_connections(&self) {
+        self.shared
+            .clients
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .close_all();
+    }
+
+    /// Sets the F/T sensor's bias (N, N·m, as [`TwinConfig::ft_bias`]) from now on: a drift or a
+    /// spike the sensor reports that the contact does not have. For fault campaigns.
+    pub fn set_ft_bias(&self, bias: [f64; 6]) {
+        self.shared.robot().set_ft_bias(bias);
+    }
+
     /// Events so far (program start and stops, protective stops, re-arms), robot time.
     pub fn events(&self) -> Vec<TwinEvent> {
         self.shared.robot().events().to_vec()

@@ -180,6 +180,11 @@ impl Robot {
         self.program.is_some()
     }
 
+    /// Replaces the F/T bias from the next cycle on.
+    pub(crate) fn set_ft_bias(&mut self, bias: [f64; 6]) {
+        self.cfg.ft_bias = bias;
+    }
+
     fn tcp_force_reported(&self) -> Vector6<f64> {
         let bias = Vector6::from_row_slice(&self.cfg.ft_bias);
         self.raw_wrench + bias - self.ft_offset
