@@ -105,6 +105,10 @@ pub struct DriverConfig {
     pub tick_sync: bool,
     /// Longest wall-clock wait for a command at a tick boundary before cycling on, s.
     pub tick_sync_timeout_s: f64,
+    /// Lock-step twins only (needs `tick_sync`): the robot clock starts held at 0 and runs
+    /// only as far as [`Driver::gate_clock`] lets it, so that a run is reproducible however
+    /// long its supervisor's checks take on the wall clock.
+    pub clock_gate: bool,
 }
 
 impl Default for DriverConfig {
@@ -129,6 +133,7 @@ impl Default for DriverConfig {
             startup_timeout_s: 5.0,
             tick_sync: false,
             tick_sync_timeout_s: 1.0,
+            clock_gate: false,
         }
     }
 }
@@ -174,6 +179,11 @@ impl DriverConfig {
                     "{name} must be positive, got {v}"
                 )));
             }
+        }
+        if self.clock_gate && !self.tick_sync {
+            return Err(DriverError::Config(
+                "clock_gate needs tick_sync (a lock-step twin)".into(),
+            ));
         }
         if !(self.back_off_m >= 0.0
             && self.retract_max_m >= self.back_off_m
@@ -421,6 +431,11 @@ struct Core {
     cycles: u64,
     /// Segment start whose tick-sync wait timed out (do not wait on it again).
     next_tick_s: Option<f64>,
+    /// With `tick_sync`: the robot time the clock may run to (see [`Driver::gate_clock`]);
+    /// `None` once a gate wait timed out.
+    clock_gate_s: Option<f64>,
+    /// Robot time the current protective stop began.
+    protective_since_s: Option<f64>,
     #[cfg(test)]
     stall: Option<Duration>,
 }
@@ -507,6 +522,8 @@ impl Driver {
                 latency_next: 0,
                 cycles: 0,
                 next_tick_s: None,
+                clock_gate_s: cfg.clock_gate.then_some(0.0),
+                protective_since_s: None,
                 #[cfg(test)]
                 stall: None,
             }),
@@ -540,6 +557,13 @@ impl Driver {
         loop {
             if f(&core) {
                 return Ok(());
+            }
+            // A gated lock-step clock runs one state at a time while we wait, so that it
+            // stops on the very state that satisfies us (see `gate_clock`).
+            let latest = core.state.as_ref().map_or(0.0, |s| s.timestamp_s);
+            if let Some(gate) = core.clock_gate_s.as_mut() {
+                *gate = gate.max(latest + 1e-6);
+                self.inner.changed.notify_all();
             }
             if let Some(Fault::Connection(why)) = &core.fault {
                 return Err(DriverError::NotReady(format!(
@@ -619,6 +643,22 @@ impl Driver {
         let (tx, rx) = std::sync::mpsc::sync_channel(1024);
         self.inner.core().lossless_subscribers.push(tx);
         Ok(rx)
+    }
+
+    /// With `clock_gate` (otherwise ignored): the robot clock runs up to the first state at or
+    /// after robot time `until_s` and waits there until this is called again with a later
+    /// time. A driver call that waits on the robot (connecting, zeroing, re-arm) moves the gate
+    /// one state at a time until it is satisfied. The clock starts held at 0, so a lock-step
+    /// run spends exactly the robot time its supervisor asks for.
+    pub fn gate_clock(&self, until_s: f64) {
+        if !self.inner.cfg.clock_gate {
+            return;
+        }
+        let mut core = self.inner.core();
+        if let Some(gate) = core.clock_gate_s.as_mut() {
+            *gate = gate.max(until_s);
+        }
+        self.inner.changed.notify_all();
     }
 
     /// The latched fault, if any.
@@ -785,6 +825,14 @@ impl Driver {
             .event(format!("re-arm requested after {fault:?}"));
         let state = state.ok_or_else(|| DriverError::NotReady("no robot state".into()))?;
         if state.safety_mode == safety_mode::PROTECTIVE_STOP {
+            self.wait_for(timeout, "the protective stop's unlock delay", |c| {
+                match (c.protective_since_s, &c.state) {
+                    (Some(since), Some(s)) => {
+                        s.timestamp_s + 1e-9 >= since + safety_mode::PROTECTIVE_UNLOCK_DELAY_S
+                    }
+                    _ => true,
+                }
+            })?;
             let mut dash = DashboardClient::connect(self.dashboard, timeout)?;
             dash.unlock_protective_stop()?;
             self.wait_for(timeout, "normal safety mode", |c| {
@@ -835,6 +883,10 @@ impl Driver {
 
     fn halt(&mut self) {
         self.inner.stop.store(true, Ordering::Relaxed);
+        // Wake a cycle thread held at the clock gate or a tick boundary (taking the lock
+        // first, so that the wake-up cannot fall between its check and its wait).
+        drop(self.inner.core());
+        self.inner.changed.notify_all();
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
@@ -877,6 +929,11 @@ fn monitors(inner: &Inner, core: &mut Core, s: &RobotState, prev_t: Option<f64>)
         if !(gap > 0.0 && gap <= cfg.stale_robot_s) {
             core.trip(Fault::StaleState { gap_s: gap });
         }
+    }
+    if s.safety_mode == safety_mode::PROTECTIVE_STOP {
+        core.protective_since_s.get_or_insert(s.timestamp_s);
+    } else {
+        core.protective_since_s = None;
     }
     if s.safety_mode != safety_mode::NORMAL {
         core.trip(Fault::SafetyStop {
@@ -986,6 +1043,41 @@ fn plan_cycle(inner: &Inner, core: &mut Core, s: &RobotState, dt: f64) -> (Mode,
             core.last_cmd_q = Some(s.q);
             (Mode::Hold, s.q)
         }
+    }
+}
+
+/// Longest wall-clock wait at the clock gate, s: a supervisor's checks between two robot-time
+/// waits (a policy's first inference on a CPU, a surface fit) can take seconds.
+const CLOCK_GATE_TIMEOUT_S: f64 = 60.0;
+
+/// With `tick_sync`: at the clock gate ([`Driver::gate_clock`]), wait until the gate moves on
+/// (a later `gate_clock`, or a driver call waiting on the robot). A wait past
+/// [`CLOCK_GATE_TIMEOUT_S`] opens the gate for good (logged): the run goes on, free-running,
+/// rather than hang.
+fn clock_gate<'a>(
+    inner: &'a Inner,
+    mut core: MutexGuard<'a, Core>,
+    s: &RobotState,
+) -> MutexGuard<'a, Core> {
+    let deadline = Instant::now() + Duration::from_secs_f64(CLOCK_GATE_TIMEOUT_S);
+    loop {
+        let gated = core.clock_gate_s.is_some_and(|g| s.timestamp_s >= g)
+            && !inner.stop.load(Ordering::Relaxed);
+        if !gated {
+            return core;
+        }
+        inner.changed.notify_all();
+        let now = Instant::now();
+        if now >= deadline {
+            core.event("clock gate: not moved on within the timeout; running free".into());
+            core.clock_gate_s = None;
+            return core;
+        }
+        core = inner
+            .changed
+            .wait_timeout(core, deadline - now)
+            .unwrap_or_else(|p| p.into_inner())
+            .0;
     }
 }
 
@@ -1107,6 +1199,7 @@ fn cycle_loop(inner: &Inner, mut client: RtdeClient, outputs: &Recipe, inputs: &
             }
             if inner.cfg.tick_sync {
                 core = tick_boundary(inner, core, &state);
+                core = clock_gate(inner, core, &state);
             }
             let dt = prev_t
                 .map(|p| state.timestamp_s - p)

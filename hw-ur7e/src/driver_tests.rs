@@ -577,3 +577,37 @@ fn driver_works_over_protocol_v1_at_125_hz() {
     assert!((end.tcp_pose.translation.vector - target.translation.vector).norm() < 1e-4);
     assert!(driver.fault().is_none(), "{:?}", driver.fault());
 }
+
+#[test]
+fn a_gated_lock_step_clock_runs_only_as_far_as_asked() {
+    let twin = Twin::start(TwinConfig::ephemeral(Clock::LockStep), Box::new(FreeSpace)).unwrap();
+    let driver = Driver::connect(DriverConfig {
+        tick_sync: true,
+        clock_gate: true,
+        ..config(&twin)
+    })
+    .unwrap();
+    // Connecting moved the gate one state at a time until READY; then the clock holds.
+    let held = driver.state().unwrap().timestamp_s;
+    std::thread::sleep(Duration::from_millis(200));
+    assert_eq!(driver.state().unwrap().timestamp_s, held);
+    // Let it run 0.5 s: it stops on the first state at or after the gate.
+    driver.gate_clock(held + 0.5);
+    let reached = wait_robot(&driver, "the gate", |s| s.timestamp_s + 1e-9 >= held + 0.5);
+    std::thread::sleep(Duration::from_millis(200));
+    let stopped = driver.state().unwrap().timestamp_s;
+    assert_eq!(stopped, reached.timestamp_s);
+    assert!(
+        stopped - (held + 0.5) < 0.002 + 1e-9,
+        "{stopped} for {}",
+        held + 0.5
+    );
+    // A gate needs tick_sync.
+    assert!(matches!(
+        Driver::connect(DriverConfig {
+            clock_gate: true,
+            ..config(&twin)
+        }),
+        Err(DriverError::Config(_))
+    ));
+}

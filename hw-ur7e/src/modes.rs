@@ -17,6 +17,8 @@ pub mod safety_mode {
     pub const NORMAL: i32 = 1;
     /// Protective stop.
     pub const PROTECTIVE_STOP: i32 = 3;
+    /// A protective stop cannot be unlocked sooner than this after it happened, s (robot time).
+    pub const PROTECTIVE_UNLOCK_DELAY_S: f64 = 5.0;
 }
 
 /// Runtime states (RTDE `runtime_state`).

@@ -59,6 +59,8 @@ const FIT_REGION_SCALE: f64 = 2.0;
 const SURFACE_SPACING_M: f64 = 0.01;
 /// How far inside the tilt cone of the registered skin the approach target must lie, deg.
 const SCAN_POSE_TILT_MARGIN_DEG: f64 = 3.0;
+/// Robot time a lock-step session starts at, s: after the driver's start-up.
+const LOCK_STEP_START_S: f64 = 1.0;
 /// Approach arrival tolerance: position m, angle rad.
 const ARRIVAL: (f64, f64) = (0.001, 0.01);
 /// F/T reading that cannot be contact while the registered surface is this far away: bias drift.
@@ -490,25 +492,22 @@ impl Run {
         }
     }
 
-    /// Waits (wall clock, bounded) for a robot state at or after `time_s` and returns the newest
-    /// one queued.
+    /// Waits (wall clock, bounded) for a robot state at or after `time_s`. Against a real robot
+    /// it returns the newest one queued (a backlog is skipped: the recorder logged it). In
+    /// lock-step it returns the first one, where the gated clock stopped, so that every run of
+    /// a config decides on the same states whatever the threads' timing.
     fn wait_state(&mut self, time_s: f64) -> Result<RobotState, String> {
+        // A lock-step clock runs only as far as asked (elsewhere this does nothing).
+        self.driver.gate_clock(time_s);
         let deadline = Instant::now() + Duration::from_secs_f64(STATE_WAIT_S);
-        loop {
+        while !self
+            .latest
+            .as_ref()
+            .is_some_and(|s| s.timestamp_s + 1e-9 >= time_s)
+        {
             let left = deadline.saturating_duration_since(Instant::now());
             match self.states.recv_timeout(left) {
-                Ok(s) => {
-                    let due = s.timestamp_s + 1e-9 >= time_s;
-                    self.latest = Some(s);
-                    if due {
-                        // Decide on the newest state: skip whatever queued up meanwhile (it is
-                        // in the log already; the recorder logged it).
-                        while let Ok(newer) = self.states.try_recv() {
-                            self.latest = Some(newer);
-                        }
-                        return self.latest.clone().ok_or_else(|| "no robot state".into());
-                    }
-                }
+                Ok(s) => self.latest = Some(s),
                 Err(RecvTimeoutError::Timeout) => {
                     return Err(format!("no robot state for {STATE_WAIT_S} s"));
                 }
@@ -517,6 +516,12 @@ impl Run {
                 }
             }
         }
+        if !self.lock_step {
+            while let Ok(newer) = self.states.try_recv() {
+                self.latest = Some(newer);
+            }
+        }
+        self.latest.clone().ok_or_else(|| "no robot state".into())
     }
 
     fn status_view(&self, reading: Option<&Reading>) -> StatusView {
@@ -536,6 +541,9 @@ impl Run {
         // Idle: wait for the operator's start.
         let start = self.driver.state();
         self.latest = start;
+        if self.lock_step && !self.start_at_lock_step_epoch() {
+            return;
+        }
         loop {
             if let Err(e) = self.wait_state(self.now_s() + TICK_S) {
                 self.end(&format!("robot lost while idle: {e}"));
@@ -573,14 +581,35 @@ impl Run {
             self.end(&format!("preflight failed: {why}"));
             return;
         }
-        // The robot clock ran on while the checks took their time (a lock-step twin runs free
-        // until the arm tracks): decide, and start the approach's clock, on the newest state.
+        // Against a real robot the clock ran on while the checks took their time: decide,
+        // and start the approach's clock, on the newest state.
         if let Err(e) = self.wait_state(self.now_s()) {
             self.end(&format!("robot lost after preflight: {e}"));
             return;
         }
         self.transition(SupervisorState::Approach, "preflight passed");
         self.tick_loop();
+    }
+
+    /// Lock-step only: start on the state at [`LOCK_STEP_START_S`], so that every run of a
+    /// config starts from the same robot time (the connection's start-up before it depends on
+    /// the wall clock). False if the robot is lost meanwhile.
+    fn start_at_lock_step_epoch(&mut self) -> bool {
+        if let Err(e) = self.wait_state(LOCK_STEP_START_S) {
+            self.end(&format!("robot lost while idle: {e}"));
+            return false;
+        }
+        if self.now_s() > LOCK_STEP_START_S + 1e-9 {
+            self.log_text(
+                3,
+                format!(
+                    "lock-step session starts at {:.3} s of robot time, after {LOCK_STEP_START_S} s: \
+                     this run is not reproducible",
+                    self.now_s()
+                ),
+            );
+        }
+        true
     }
 
     fn refuse(&mut self, command: &OperatorCommand) {

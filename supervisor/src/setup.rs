@@ -118,6 +118,7 @@ pub fn prepare(
         ),
     };
     driver_config.tick_sync = lock_step;
+    driver_config.clock_gate = lock_step;
     if lock_step {
         // A lock-step twin's clock stops while the driver waits (for a tick, or for the audit
         // log to take a state), so silence on the wall clock is not staleness; the robot-time

@@ -154,3 +154,37 @@ fn an_expert_session_verifies_and_replays_with_zero_mismatches() {
     assert_eq!(replayed.ticks_replayed, run.report.ticks);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn two_lock_step_sessions_of_one_config_decide_identically() {
+    let dir = scratch("determinism");
+    let runs: Vec<_> = (0..2)
+        .map(|_| {
+            let config = sim_config(4, "heldout-26.0", "adversarial:5:push,spin", &dir);
+            run_monitored(config, SetupOptions::default()).expect("session runs")
+        })
+        .collect();
+    let (a, b) = (&runs[0].report, &runs[1].report);
+    assert!(a.ticks > 100, "{}", a.ticks);
+    assert_eq!(
+        (
+            a.ticks,
+            &a.interventions_by_constraint,
+            a.chunks,
+            a.success_tick
+        ),
+        (
+            b.ticks,
+            &b.interventions_by_constraint,
+            b.chunks,
+            b.success_tick
+        )
+    );
+    assert_eq!(a.robot_time_s.to_bits(), b.robot_time_s.to_bits());
+    assert_eq!(
+        a.max_measured_force_n.to_bits(),
+        b.max_measured_force_n.to_bits()
+    );
+    assert_eq!(a.max_tilt_deg.to_bits(), b.max_tilt_deg.to_bits());
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -11,9 +11,6 @@ use crate::rtde::protocol::{FieldType, Value};
 
 pub use crate::modes::{robot_mode, runtime_state, safety_mode};
 
-/// Seconds a protective stop must last before it may be unlocked.
-pub const PROTECTIVE_UNLOCK_DELAY_S: f64 = 5.0;
-
 /// Something that happened in the twin, stamped with robot time.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct TwinEvent {
@@ -261,7 +258,7 @@ impl Robot {
     pub fn unlock_protective_stop(&mut self) -> Result<(), String> {
         match self.protective_since_s {
             None => Ok(()),
-            Some(t) if self.time_s - t < PROTECTIVE_UNLOCK_DELAY_S => {
+            Some(t) if self.time_s - t < safety_mode::PROTECTIVE_UNLOCK_DELAY_S => {
                 Err("Cannot unlock protective stop until 5s after occurrence. Always inspect cause of protective stop before unlocking".into())
             }
             Some(_) => {
