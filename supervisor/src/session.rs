@@ -59,6 +59,8 @@ const FIT_REGION_SCALE: f64 = 2.0;
 const SURFACE_SPACING_M: f64 = 0.01;
 /// How far inside the tilt cone of the registered skin the approach target must lie, deg.
 const SCAN_POSE_TILT_MARGIN_DEG: f64 = 3.0;
+/// Wall-clock limit of one QP solve in lock-step, s (see `run`).
+const LOCK_STEP_SOLVE_LIMIT_S: f64 = 10.0;
 /// Robot time a lock-step session starts at, s: after the driver's start-up.
 const LOCK_STEP_START_S: f64 = 1.0;
 /// Approach arrival tolerance: position m, angle rad.
@@ -290,7 +292,13 @@ struct Reading {
 /// Runs a session to its end and finishes the audit log.
 pub fn run(parts: SessionParts) -> Result<SessionReport, SessionError> {
     let wall = Instant::now();
-    let settings = FilterSettings::default();
+    let mut settings = FilterSettings::default();
+    if parts.lock_step {
+        // The robot clock waits for the filter, so a wall-clock limit on the solve would only
+        // make the run depend on the machine's load; the iteration limit still bounds it.
+        settings.tick_time_limit_s = LOCK_STEP_SOLVE_LIMIT_S;
+        settings.chunk_time_limit_s = LOCK_STEP_SOLVE_LIMIT_S;
+    }
     let filter = SafetyFilter::new(parts.limits.clone(), settings.clone())
         .map_err(|e| SessionError::Limits(e.to_string()))?;
     let estimator = StiffnessEstimator::new(StiffnessConfig::default())

@@ -16,7 +16,9 @@ use audit_logs::{VerifyOptions, VerifyStatus, verify};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, Ordering};
 use supervisor::setup::SetupOptions;
-use system_tests::{Monitored, builtin, run_monitored, run_monitored_with, scratch, sim_config};
+use system_tests::{
+    FORCE_TOLERANCE_N, Monitored, builtin, run_monitored, run_monitored_with, scratch, sim_config,
+};
 
 fn codes(run: &Monitored) -> Vec<String> {
     run.report
@@ -99,8 +101,8 @@ fn a_policy_that_stops_answering_is_a_clean_fault() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// The log verifies, or (where the fault cut the session short of its end record) is intact
-/// up to the fault.
+/// The session's log verifies: chain, signatures and completeness, every decision up to the
+/// fault and after it.
 fn assert_log_holds(run: &Monitored) {
     let v = verify(&run.audit_path, &VerifyOptions::default()).unwrap();
     assert_eq!(v.status, VerifyStatus::Verified, "{v:?}");
@@ -167,7 +169,11 @@ fn an_ft_spike_trips_the_reflex_and_the_arm_retracts() {
         "{faults:?}"
     );
     assert_eq!(run.report.final_state, "done");
-    assert!(run.world.force_n < 20.0 + 1.5, "{}", run.world.force_n);
+    assert!(
+        run.world.force_n < 20.0 + FORCE_TOLERANCE_N,
+        "{}",
+        run.world.force_n
+    );
     assert_log_holds(&run);
     std::fs::remove_dir_all(&dir).ok();
 }
