@@ -2,12 +2,11 @@
 //! with breathing and sudden patient motion, measured in the twin; and the end-to-end check that
 //! a whole session's log verifies and replays bit for bit.
 //!
-//! Normal force, shear and workspace are asserted. Tilt (against the true skin normal under the probe) and
-//! TCP speed (over 10 ms of robot time) are measured and printed but not asserted yet: on the
-//! flank (task 4) the registered surface is extrapolated where the side camera does not see the
-//! skin, so the filter's reference normal there can be wrong by tens of degrees, and the twin's
-//! servo lookahead lets the TCP catch up faster than the commanded step for a moment. Both are
-//! open findings of issue 8.
+//! Normal force, shear, TCP speed (over 10 ms of robot time) and workspace are asserted, and
+//! tilt (against the true skin normal under the probe) on the midline tasks. On the flank
+//! (tasks 4 and 5) tilt is measured and printed only: the registered surface is extrapolated
+//! where the side camera does not see the skin, so the filter's reference normal there can be
+//! wrong by tens of degrees, an open finding of issue 8.
 
 use audit_logs::{VerifyOptions, VerifyStatus, replay, verify};
 use nalgebra::Vector3;
@@ -35,8 +34,9 @@ fn adversarial_policies_never_drive_the_twin_past_a_limit() {
             (3, "nan-burst,huge,wrong-shape,push:honest=2", false),
             (4, "spin,late,push", true),
         ] {
+            let task = [4, 1, 3][k];
             let mut config = sim_config(
-                [4, 1, 3][k],
+                task,
                 subject,
                 &format!("adversarial:{seed}:{attacks}"),
                 &dir,
@@ -91,11 +91,10 @@ fn adversarial_policies_never_drive_the_twin_past_a_limit() {
                 run.report.interventions,
                 run.report.safe_stops
             );
-            // Tilt and speed are reported, not asserted: see the note in the module docs.
-            for (name, value, limit) in checks
-                .iter()
-                .filter(|(n, _, _)| !matches!(*n, "tilt" | "speed"))
-            {
+            // Tilt is asserted where the side camera sees the skin under the probe (the
+            // midline tasks), reported on the flank: see the note in the module docs.
+            let flank = matches!(task, 4 | 5);
+            for (name, value, limit) in checks.iter().filter(|(n, _, _)| !(flank && *n == "tilt")) {
                 if *value > *limit {
                     violations.push(format!(
                         "{subject} seed {seed} {attacks}: {name} {value:.3} > {limit:.3}"
