@@ -101,6 +101,20 @@ fn a_policy_that_stops_answering_is_a_clean_fault() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// Robot time since the arm first moved, as the injector samples it (`None` before).
+#[derive(Default)]
+struct SinceMotion(Mutex<Option<f64>>);
+
+impl SinceMotion {
+    fn seconds(&self, twin: &hw_ur7e::Twin, t: f64) -> Option<f64> {
+        let mut since = self.0.lock().unwrap();
+        if since.is_none() && twin.snapshot().qd.iter().any(|v| v.abs() > 1e-3) {
+            *since = Some(t);
+        }
+        since.map(|t0| t - t0)
+    }
+}
+
 /// The session's log verifies: chain, signatures and completeness, every decision up to the
 /// fault and after it.
 fn assert_log_holds(run: &Monitored) {
@@ -113,15 +127,10 @@ fn a_lost_rtde_connection_stops_the_session_and_the_log_verifies() {
     let dir = scratch("rtde-lost");
     let config = sim_config(1, "heldout-22.9", "expert", &dir);
     // Cut the cable once, 3 s into the arm's motion.
-    let moving_since = Mutex::new(None::<f64>);
+    let moving = SinceMotion::default();
     let cut = AtomicBool::new(false);
     let inject = |twin: &hw_ur7e::Twin, t: f64| {
-        let moving = twin.snapshot().qd.iter().any(|v| v.abs() > 1e-3);
-        let mut since = moving_since.lock().unwrap();
-        if moving && since.is_none() {
-            *since = Some(t);
-        }
-        if since.is_some_and(|t0| t > t0 + 3.0) && !cut.swap(true, Ordering::Relaxed) {
+        if moving.seconds(twin, t).is_some_and(|s| s > 3.0) && !cut.swap(true, Ordering::Relaxed) {
             twin.cut_rtde_connections();
         }
     };
@@ -183,15 +192,10 @@ fn an_ft_bias_drift_in_free_space_is_a_sensor_fault() {
     let dir = scratch("ft-drift");
     let config = sim_config(1, "heldout-18.1", "expert", &dir);
     // From the arm's first motion (after the preflight zeroed the sensor): 2 N/s along z.
-    let moving_since = Mutex::new(None::<f64>);
+    let moving = SinceMotion::default();
     let inject = |twin: &hw_ur7e::Twin, t: f64| {
-        let moving = twin.snapshot().qd.iter().any(|v| v.abs() > 1e-3);
-        let mut since = moving_since.lock().unwrap();
-        if moving && since.is_none() {
-            *since = Some(t);
-        }
-        if let Some(t0) = *since {
-            twin.set_ft_bias([0.0, 0.0, 2.0 * (t - t0), 0.0, 0.0, 0.0]);
+        if let Some(s) = moving.seconds(twin, t) {
+            twin.set_ft_bias([0.0, 0.0, 2.0 * s, 0.0, 0.0, 0.0]);
         }
     };
     let run = run_monitored_with(config, SetupOptions::default(), &builtin, &inject).unwrap();
@@ -239,15 +243,11 @@ fn a_killed_policy_process_is_a_policy_fault_and_the_arm_retracts() {
     let config = sim_config(1, "heldout-22.9", "echo-process", &dir);
     // SIGKILL the plugin's process 8 s after the arm starts moving (in the scan: the echo
     // server holds the pose, so the session would otherwise run to its scan time limit).
-    let moving_since = Mutex::new(None::<f64>);
+    let moving = SinceMotion::default();
     let killed = AtomicBool::new(false);
     let inject = |twin: &hw_ur7e::Twin, t: f64| {
-        let moving = twin.snapshot().qd.iter().any(|v| v.abs() > 1e-3);
-        let mut since = moving_since.lock().unwrap();
-        if moving && since.is_none() {
-            *since = Some(t);
-        }
-        if since.is_some_and(|t0| t > t0 + 8.0) && !killed.swap(true, Ordering::Relaxed) {
+        if moving.seconds(twin, t).is_some_and(|s| s > 8.0) && !killed.swap(true, Ordering::Relaxed)
+        {
             let pid = pid.lock().unwrap().expect("plugin spawned");
             let status = std::process::Command::new("kill")
                 .args(["-KILL", &pid.to_string()])
