@@ -20,8 +20,8 @@ pub struct PolicyArgs {
 enum PolicyCommand {
     /// Serve a policy over the openpi WebSocket protocol (any openpi client can use it).
     Serve {
-        /// hold, scripted:NAME, adversarial:SEED[:ATTACKS], replay:FILE, manifest:FILE, usvla:DIR, or
-        /// openpi://host:port (relays another server).
+        /// hold, scripted:NAME, adversarial:SEED[:ATTACKS[:honest=N]], replay:FILE,
+        /// manifest:FILE, usvla:DIR, or openpi://host:port (relays another server).
         #[arg(long)]
         policy: String,
         /// TCP port.
@@ -145,7 +145,7 @@ pub fn policy_from_spec(spec: &str) -> Result<Box<dyn Policy>> {
     match BuiltinSpec::parse(spec).and_then(|s| s.build()) {
         Ok(policy) => Ok(policy),
         Err(policy_builtin::BuiltinError::UnknownSpec(_)) => bail!(
-            "unknown policy spec {spec:?}: expected hold, scripted:NAME, adversarial:SEED[:ATTACKS], replay:FILE, \
+            "unknown policy spec {spec:?}: expected hold, scripted:NAME, adversarial:SEED[:ATTACKS[:honest=N]], replay:FILE, \
              manifest:FILE, openpi://HOST:PORT, openpi+wss://HOST:PORT, ws://... or wss://..."
         ),
         Err(e) => Err(anyhow!("{e}")),
