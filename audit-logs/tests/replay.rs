@@ -4,44 +4,7 @@ mod common;
 
 use audit_logs::*;
 use common::*;
-use safety_qp::{
-    FilterRequest, FilterState, JointState, Limits, Nominal, Pose, Step, StiffnessBounds, Wrench,
-};
-
-fn request(tick: u64, nominal: Nominal) -> FilterRequest {
-    let pose = Pose {
-        position_m: [0.0, 0.0, 0.3],
-        rotation_vector_rad: [std::f64::consts::PI, 0.0, 0.0],
-    };
-    let mut jacobian = [[0.0; 6]; 6];
-    for (i, row) in jacobian.iter_mut().enumerate() {
-        row[i] = 1.0;
-    }
-    FilterRequest {
-        state: FilterState {
-            tick,
-            tick_period_s: 1.0 / 15.0,
-            commanded_pose: pose,
-            previous_step: Step::default(),
-            measured_pose: pose,
-            measured_wrench: Wrench::default(),
-            measurement_age_s: 0.002,
-            joints: JointState {
-                positions_rad: [0.0; 6],
-                jacobian,
-                lower_rad: [-3.0; 6],
-                upper_rad: [3.0; 6],
-            },
-            contact_normal: None,
-            stiffness: StiffnessBounds::default(),
-            surface: None,
-            scanning: false,
-        },
-        limits: Limits::default(),
-        settings: Default::default(),
-        nominal,
-    }
-}
+use safety_qp::{FilterRequest, Nominal, Pose};
 
 fn tick_for(tick: u64, req: &FilterRequest, decision: serde_json::Value) -> TickRecord {
     let mut r = synthetic::tick_record(tick);
@@ -72,6 +35,7 @@ fn logged_decisions_replay_identically_and_a_changed_one_is_listed() {
         let req = request(
             tick,
             Nominal::Step(vec![scale, -scale * 0.3, 0.0, 0.0, 0.0, 0.01 * tick as f64]),
+            None,
         );
         let mut decision = serde_json::to_value(req.evaluate().unwrap()).unwrap();
         if tick == 7 {
@@ -93,6 +57,7 @@ fn logged_decisions_replay_identically_and_a_changed_one_is_listed() {
                 rotation_vector_rad: [std::f64::consts::PI, 0.0, 0.0],
             },
         ]),
+        None,
     );
     let mut chunk = synthetic::chunk_record(0, 12);
     chunk.request = serde_json::to_value(&chunk_req).unwrap();

@@ -10,10 +10,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use audit_logs::rerun_export::{RerunSink, export_into, export_rrd, sdk};
 use audit_logs::*;
 use common::*;
-use safety_qp::{
-    FilterRequest, FilterState, JointState, Limits, Nominal, Pose, Step, StiffnessBounds,
-    SurfaceSpec, Wrench,
-};
+use safety_qp::{Nominal, Pose, SurfaceSpec};
 
 /// Entity paths and row counts of what reached a memory sink, read back from the Arrow
 /// messages themselves (independently of the sink's own counters).
@@ -124,41 +121,6 @@ fn what_the_sink_counts_is_what_reaches_the_stream() {
         assert_eq!(received.get(entity), Some(n), "{entity}");
     }
     assert!(received["camera/ultrasound"] == 40);
-}
-
-fn request(tick: u64, nominal: Nominal, surface: Option<SurfaceSpec>) -> FilterRequest {
-    let pose = Pose {
-        position_m: [0.0, 0.0, 0.3],
-        rotation_vector_rad: [std::f64::consts::PI, 0.0, 0.0],
-    };
-    let mut jacobian = [[0.0; 6]; 6];
-    for (i, row) in jacobian.iter_mut().enumerate() {
-        row[i] = 1.0;
-    }
-    FilterRequest {
-        state: FilterState {
-            tick,
-            tick_period_s: 1.0 / 15.0,
-            commanded_pose: pose,
-            previous_step: Step::default(),
-            measured_pose: pose,
-            measured_wrench: Wrench::default(),
-            measurement_age_s: 0.002,
-            joints: JointState {
-                positions_rad: [0.0; 6],
-                jacobian,
-                lower_rad: [-3.0; 6],
-                upper_rad: [3.0; 6],
-            },
-            contact_normal: None,
-            stiffness: StiffnessBounds::default(),
-            surface,
-            scanning: false,
-        },
-        limits: Limits::default(),
-        settings: Default::default(),
-        nominal,
-    }
 }
 
 #[test]

@@ -276,3 +276,44 @@ pub fn index_of(c: &Contents, topic: &str, nth: usize) -> usize {
         .map(|(i, _)| i)
         .unwrap_or_else(|| panic!("no {nth}th record on {topic}"))
 }
+
+/// A filter request for `nominal` at `tick`: the probe 0.3 m up, pointing down, at rest, with
+/// an identity Jacobian and the default limits.
+pub fn request(
+    tick: u64,
+    nominal: safety_qp::Nominal,
+    surface: Option<safety_qp::SurfaceSpec>,
+) -> safety_qp::FilterRequest {
+    let pose = safety_qp::Pose {
+        position_m: [0.0, 0.0, 0.3],
+        rotation_vector_rad: [std::f64::consts::PI, 0.0, 0.0],
+    };
+    let mut jacobian = [[0.0; 6]; 6];
+    for (i, row) in jacobian.iter_mut().enumerate() {
+        row[i] = 1.0;
+    }
+    safety_qp::FilterRequest {
+        state: safety_qp::FilterState {
+            tick,
+            tick_period_s: 1.0 / 15.0,
+            commanded_pose: pose,
+            previous_step: safety_qp::Step::default(),
+            measured_pose: pose,
+            measured_wrench: safety_qp::Wrench::default(),
+            measurement_age_s: 0.002,
+            joints: safety_qp::JointState {
+                positions_rad: [0.0; 6],
+                jacobian,
+                lower_rad: [-3.0; 6],
+                upper_rad: [3.0; 6],
+            },
+            contact_normal: None,
+            stiffness: safety_qp::StiffnessBounds::default(),
+            surface,
+            scanning: false,
+        },
+        limits: safety_qp::Limits::default(),
+        settings: Default::default(),
+        nominal,
+    }
+}
