@@ -1,16 +1,19 @@
 #!/usr/bin/env bash
-# Peer test: the `rerun` command of the PyPI `rerun-sdk` package loads and verifies the `.rrd`
-# that `usvla audit export --rerun` writes from a session (full-size images), and shows what
-# Rerun's own MCAP importer makes of the session file itself.
-#
-# Not part of `.ci/run` yet: the `rerun` feature's clean build takes over 90 minutes on this
-# two-core machine, beyond the CI limit. Run it by hand: `bash .ci/feature/rerun.sh`.
+# The `rerun` cargo feature (issue 5, and `--rerun-connect` of issue 8), run by `.ci/run`:
+# - the feature's own tests in `audit-logs` (export, memory sink, live sink);
+# - the `rerun` command of the PyPI `rerun-sdk` package loads and verifies the `.rrd` that
+#   `usvla audit export --rerun` writes from a session (full-size images), and shows what
+#   Rerun's own MCAP importer makes of the session file itself;
+# - `usvla demo --rerun-connect` streams a whole session live to a Rerun gRPC server, which
+#   saves what arrives; the saved recording holds the session's entities.
+# The feature's dependencies take about 20 minutes to build clean on two cores; CI keeps them
+# in its warm target directory.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-target}"
 USVLA="$CARGO_TARGET_DIR/release/usvla"
-# The export needs the `rerun` feature (.ci/run builds it; a no-op then).
 cargo build --quiet --release -p supervisor --features rerun
+cargo test --quiet --release -p audit-logs --features rerun --test rerun_export
 
 if [ ! -x .venv/bin/python ]; then python3 -m venv .venv; fi
 .venv/bin/pip install --quiet --disable-pip-version-check "rerun-sdk==0.36.3"
@@ -19,7 +22,7 @@ RERUN=.venv/bin/rerun
 
 work="$(mktemp -d)"
 trap 'rm -rf "$work"' EXIT
-cargo run --quiet --release -p audit-logs --example write_session -- "$work/session.mcap" 45 full > /dev/null
+cargo run --quiet --release -p audit-logs --example write_session -- "$work/session.mcap" 100 full > /dev/null
 
 start=$(date +%s.%N)
 "$USVLA" audit export "$work/session.mcap" --rerun "$work/session.rrd" > "$work/export.json"
@@ -50,4 +53,23 @@ set +e; "$USVLA" audit export "$work/session.mcap" --rerun "$work/session.rrd" >
 "$RERUN" mcap convert "$work/session.mcap" -o "$work/imported.rrd" 2> /dev/null
 "$RERUN" rrd verify "$work/imported.rrd"
 "$RERUN" rrd print "$work/imported.rrd" 2> /dev/null | grep -c 'McapMessage:data' | xargs -I{} echo "rerun mcap convert: {} raw-message chunks"
-echo "rerun rrd verify on usvla audit export: 1 passed, 0 failed"
+
+# Live: a gRPC server that saves what arrives, and a demo session streaming to it.
+port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+# In its own process group: `rerun` is a Python launcher with the viewer binary as its child.
+setsid "$RERUN" --serve-grpc --port "$port" --save "$work/live.rrd" > "$work/server.log" 2>&1 &
+server=$!
+trap 'kill -TERM -- "-$server" 2> /dev/null || true; rm -rf "$work"' EXIT
+for _ in $(seq 50); do grep -q "Listening for gRPC" "$work/server.log" && break; sleep 0.2; done
+"$USVLA" demo --out "$work/demo" --rerun-connect "127.0.0.1:$port" > "$work/demo.txt"
+grep -q "live view .* 0 failed" "$work/demo.txt" || { echo "FAILED: live view"; cat "$work/demo.txt"; exit 1; }
+grep "live view" "$work/demo.txt"
+sleep 1
+# (A background job of a script ignores SIGINT; the server writes as data arrives.)
+kill -TERM -- "-$server"; wait "$server" 2> /dev/null || true
+"$RERUN" rrd stats "$work/live.rrd" > "$work/live_stats.txt" 2>&1
+for entity in /world/tcp /world/chunk/nominal /world/chunk/filtered /camera/ultrasound /robot/force_n \
+              /tick/force_n /supervisor/state; do
+  grep -q "^$entity:" "$work/live_stats.txt" || { echo "FAILED: $entity not in the live recording"; cat "$work/live_stats.txt"; exit 1; }
+done
+echo "rerun: usvla audit export verified, Rerun's MCAP import verified, live view of a demo session saved by a Rerun server"

@@ -23,7 +23,7 @@
 use std::collections::BTreeMap;
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use rerun::{RecordingStream, RecordingStreamBuilder, TimeCell};
 use serde::{Deserialize, Serialize};
@@ -1011,9 +1011,15 @@ impl RerunSink {
 
     /// Logs what is still pending (the open trail segments) and waits until the sink has it.
     pub fn flush(&mut self) -> Result<(), AuditError> {
+        self.flush_within(Duration::MAX)
+    }
+
+    /// [`Self::flush`], waiting at most `timeout` for the sink (a live viewer that went away
+    /// must not hold up the end of a session).
+    pub fn flush_within(&mut self, timeout: Duration) -> Result<(), AuditError> {
         self.tcp_trail.flush(&self.rec, &mut self.rows)?;
         self.command_trail.flush(&self.rec, &mut self.rows)?;
-        self.rec.flush_blocking().map_err(rerun_err)
+        self.rec.flush_with_timeout(timeout).map_err(rerun_err)
     }
 
     /// Flushes and closes the stream (an `.rrd` file gets its footer).

@@ -192,7 +192,7 @@ impl SafetyFilter {
     ) -> Option<(ExportedQp, DefaultSettings<f64>)> {
         let situation = Situation::read(state, &self.limits).ok()?;
         let step = nominal_step(nominal).ok()?;
-        let (problem, _) = self.tick_problem(state, &situation, &step);
+        let (problem, _) = self.tick_problem(state, &situation, &step, 0.0);
         Some((problem.export(), self.tick_solver.settings()?))
     }
 
@@ -210,11 +210,13 @@ impl SafetyFilter {
 
     /// The one-step QP for a nominal step and that step as QP variables. The reference
     /// orientation is the commanded one, so `δ_1` is exactly the step's rotation vector.
+    /// `surface_correction_mm` tightens the surface-depth row (see [`Self::project_step`]).
     fn tick_problem(
         &self,
         state: &FilterState,
         situation: &Situation,
         step: &Step,
+        surface_correction_mm: f64,
     ) -> (ConicProblem, Vec<f64>) {
         let references = [Reference {
             rotation: situation.commanded.rotation,
@@ -225,7 +227,9 @@ impl SafetyFilter {
             position_mm: step.dp() * MM,
             rotation_mrad: step.dphi() * MM,
         };
-        let problem = self.builder(state, situation, &references).build(&[target]);
+        let problem = self
+            .builder(state, situation, &references, surface_correction_mm)
+            .build(&[target]);
         (problem, stack(&[target]))
     }
 
@@ -238,11 +242,19 @@ impl SafetyFilter {
         nominal: &[Pose],
     ) -> (ConicProblem, Vec<Reference>, Vec<f64>) {
         let (references, targets) = chunk_references(situation, nominal);
-        let problem = self.builder(state, situation, &references).build(&targets);
+        let problem = self
+            .builder(state, situation, &references, 0.0)
+            .build(&targets);
         (problem, references, stack(&targets))
     }
 
     /// Runs the tick QP; returns the filtered step if the solver gave a usable one.
+    ///
+    /// The surface-depth row is linear in the step (`d + n·Δp`), the skin is not. When the
+    /// exact distance at the step's end falls short of the row's prediction by `e` and the
+    /// margin left is within that error, the QP is solved again with the row tightened by `e`
+    /// (at most [`SURFACE_RESOLVES`] times): the step the verifier then checks keeps the margin
+    /// the barrier meant, instead of being refused for a fraction of a millimetre of curvature.
     fn project_step(
         &mut self,
         state: &FilterState,
@@ -250,23 +262,35 @@ impl SafetyFilter {
         step: &Step,
         decision: &mut Decision,
     ) -> Option<Step> {
-        let (problem, nominal_x) = self.tick_problem(state, situation, step);
-        let (report, x) = solve_or_pass(&mut self.tick_solver, &problem, nominal_x);
-        decision.solver = report;
-        if !decision.solver.status.usable() {
-            return None;
-        }
-        decision.constraints = step_reports(&problem, &x, 0);
-        let filtered = if decision.solver.status == SolverStatus::NominalFeasible {
-            *step
-        } else {
-            Step {
-                dp_m: [x[0] / MM, x[1] / MM, x[2] / MM],
-                dphi_rad: [x[3] / MM, x[4] / MM, x[5] / MM],
+        let mut correction_mm = 0.0;
+        for attempt in 0..=SURFACE_RESOLVES {
+            let (problem, nominal_x) = self.tick_problem(state, situation, step, correction_mm);
+            let (report, x) = solve_or_pass(&mut self.tick_solver, &problem, nominal_x);
+            decision.solver = report;
+            if !decision.solver.status.usable() {
+                return None;
             }
-        };
-        decision.filtered = Some(filtered);
-        Some(filtered)
+            decision.constraints = step_reports(&problem, &x, 0);
+            let filtered = if decision.solver.status == SolverStatus::NominalFeasible {
+                *step
+            } else {
+                Step {
+                    dp_m: [x[0] / MM, x[1] / MM, x[2] / MM],
+                    dphi_rad: [x[3] / MM, x[4] / MM, x[5] / MM],
+                }
+            };
+            let shortfall_mm = depth_shortfall_mm(situation, &self.limits, &filtered);
+            let needs_another = shortfall_mm
+                .is_some_and(|(short, margin_left)| short > correction_mm && margin_left < short);
+            if !needs_another || attempt == SURFACE_RESOLVES {
+                decision.filtered = Some(filtered);
+                return Some(filtered);
+            }
+            if let Some((short, _)) = shortfall_mm {
+                correction_mm = short + SURFACE_CORRECTION_PAD_MM;
+            }
+        }
+        None
     }
 
     fn fall_back(
@@ -302,6 +326,7 @@ impl SafetyFilter {
         state: &'a FilterState,
         situation: &'a Situation,
         references: &'a [Reference],
+        surface_correction_mm: f64,
     ) -> PathBuilder<'a> {
         PathBuilder {
             state,
@@ -309,6 +334,7 @@ impl SafetyFilter {
             situation,
             references,
             weights: self.settings.weights(),
+            surface_correction_mm,
         }
     }
 
@@ -354,6 +380,27 @@ impl SafetyFilter {
         });
         decision
     }
+}
+
+/// Extra solves of the tick QP with a tightened surface-depth row.
+const SURFACE_RESOLVES: usize = 2;
+/// Added to a measured linearisation shortfall when tightening the row, mm.
+const SURFACE_CORRECTION_PAD_MM: f64 = 1.0e-3;
+
+/// How far the exact surface distance at the end of `step` falls short of the surface-depth
+/// row's linear prediction, mm, with the exact depth margin left there, mm; `None` without a
+/// surface or where the prediction is not too optimistic.
+fn depth_shortfall_mm(situation: &Situation, limits: &Limits, step: &Step) -> Option<(f64, f64)> {
+    let surface = situation.surface.as_ref()?;
+    let (d, n) = (situation.distance_m?, situation.surface_normal?);
+    let dp = step.dp();
+    let predicted = d + n.dot(&dp);
+    let exact = surface
+        .query(&(situation.commanded.translation.vector + dp))
+        .distance_m;
+    let short = (predicted - exact) * MM;
+    let margin_left = (exact + limits.workspace.max_indentation_m) * MM;
+    (short > 0.0).then_some((short, margin_left))
 }
 
 fn not_run() -> SolverReport {

@@ -164,6 +164,10 @@ pub(crate) struct PathBuilder<'a> {
     pub(crate) situation: &'a Situation,
     pub(crate) references: &'a [Reference],
     pub(crate) weights: Weights,
+    /// Extra tightening of every surface-depth row, mm: zero on the first solve; the tick
+    /// filter raises it by what the exact surface query finds the linearised row overestimated
+    /// (the surface's curvature and the kinks between height-map cells), then solves again.
+    pub(crate) surface_correction_mm: f64,
 }
 
 impl PathBuilder<'_> {
@@ -414,16 +418,20 @@ impl PathBuilder<'_> {
         let n = s.normal;
         let gamma = self.gamma_translation();
         let along_normal = |scale: f64| move |j: usize| dot(&(n * scale), &self.position(j));
-        if let Some(d) = s.distance_m {
-            // Surface depth: margin h = (d + n·x) + D_max (mm), c = n·x.
+        if let (Some(d), Some(n_s)) = (s.distance_m, s.surface_normal) {
+            // Surface depth along the surface's own normal n_s (the gradient of d):
+            // margin h = (d + n_s·x) + D_max - e (mm), c = n_s·x, where e >= 0 is the
+            // tightening that covers the curvature the linearisation misses (see
+            // `PathBuilder::surface_correction_mm`); h_0 is the true current margin.
             let h = (d + l.workspace.max_indentation_m) * MM;
             let margin = Margin {
-                h_const: h,
+                h_const: h - self.surface_correction_mm,
                 h_0: h,
                 per_step_reach: self.free_step_mm(),
                 sure_per_step: self.sure_step_mm(),
             };
-            let (row, may_bind) = self.barrier(k, margin, &along_normal(1.0), gamma);
+            let change = move |j: usize| dot(&n_s, &self.position(j));
+            let (row, may_bind) = self.barrier(k, margin, &change, gamma);
             problem.linear(ConstraintKind::SurfaceDepth, k - 1, may_bind, row.row());
         }
         if !near {

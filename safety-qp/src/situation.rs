@@ -29,6 +29,10 @@ pub(crate) struct Situation {
     pub(crate) surface: Option<BodySurface>,
     /// Signed distance of the commanded position from the skin, m, when a surface is known.
     pub(crate) distance_m: Option<f64>,
+    /// The surface's own outward normal at the commanded position: the gradient of
+    /// `distance_m`, which the surface-depth row is linearised along (the contact normal the
+    /// state reports may differ, and a row along it would mispredict the depth to first order).
+    pub(crate) surface_normal: Option<Vector3<f64>>,
     /// Measured force along the outward normal (compressive contact force), N.
     pub(crate) normal_force_n: f64,
     /// Measured force in the skin's tangent plane, N.
@@ -80,6 +84,7 @@ impl Situation {
         let normal_force_n = force.dot(&normal);
         let lateral_force_n = force - normal * normal_force_n;
         let distance_m = query.map(|q| q.distance_m);
+        let surface_normal = query.map(|q| q.normal);
         let dt = state.tick_period_s;
         let in_contact = normal_force_n >= limits.force.contact_threshold_n
             || distance_m.is_some_and(|d| d <= 0.0);
@@ -121,6 +126,7 @@ impl Situation {
             reference_axis: -normal,
             surface,
             distance_m,
+            surface_normal,
             normal_force_n,
             lateral_force_n,
             in_contact,

@@ -21,7 +21,7 @@ pub struct SurfaceError(pub String);
 #[serde(rename_all = "snake_case", deny_unknown_fields)]
 pub enum SurfaceSpec {
     /// Skin height `z = h(x, y)` on a regular grid, bilinearly interpolated; outside the grid
-    /// the nearest edge value is used.
+    /// the edge's slope fades out over `HEIGHT_MAP_EDGE_BLEND_M` (continuous height and slope).
     HeightMap {
         /// Base-frame (x, y) of grid sample (0, 0), m.
         origin_m: [f64; 2],
@@ -203,7 +203,21 @@ fn nearest_face_normal(mesh: &TriMesh, point: &ParryVector) -> Vector3<f64> {
         .unwrap_or_else(Vector3::z)
 }
 
-/// Bilinear height and its slopes at (x, y), clamped to the grid.
+/// How far past the edge of a height map its slope fades out, m (see [`height_and_slope`]).
+pub const HEIGHT_MAP_EDGE_BLEND_M: f64 = 0.03;
+
+/// Bilinear height and its slopes at (x, y).
+///
+/// Outside the grid the surface continues from the nearest edge point `c` with the edge's
+/// slope `s` fading linearly to zero over [`HEIGHT_MAP_EDGE_BLEND_M`] = L, per axis:
+/// `h = B(c) + s_x φ(u_x) + s_y φ(u_y)` with `u = p - c` and `φ(u) = u - u|u|/(2L)` for
+/// `|u| <= L`, `sign(u) L/2` beyond, so `φ' = max(0, 1 - |u|/L)`. Height and slope are
+/// continuous at the edge and the height stays within `|s| L/2` of the edge value. The slopes
+/// returned are the exact derivatives of that height, so the filter's first-order prediction
+/// from them and the verifier's exact query agree to second order everywhere, also off the map
+/// (a clamped height with the edge cell's slope disagreed to first order there). Where only one
+/// axis is off the map the slope along the other carries the bilinear twist term `t φ(u)`,
+/// `t = ∂²B/∂x∂y`.
 fn height_and_slope(
     origin: &[f64; 2],
     spacing: f64,
@@ -213,8 +227,10 @@ fn height_and_slope(
     x: f64,
     y: f64,
 ) -> (f64, f64, f64) {
-    let gx = ((x - origin[0]) / spacing).clamp(0.0, (nx - 1) as f64);
-    let gy = ((y - origin[1]) / spacing).clamp(0.0, (ny - 1) as f64);
+    let gx_raw = (x - origin[0]) / spacing;
+    let gy_raw = (y - origin[1]) / spacing;
+    let gx = gx_raw.clamp(0.0, (nx - 1) as f64);
+    let gy = gy_raw.clamp(0.0, (ny - 1) as f64);
     let ix = (gx.floor() as usize).min(nx - 2);
     let iy = (gy.floor() as usize).min(ny - 2);
     let (fx, fy) = (gx - ix as f64, gy - iy as f64);
@@ -229,9 +245,30 @@ fn height_and_slope(
         + h10 * fx * (1.0 - fy)
         + h01 * (1.0 - fx) * fy
         + h11 * fx * fy;
-    let dh_dx = ((h10 - h00) * (1.0 - fy) + (h11 - h01) * fy) / spacing;
-    let dh_dy = ((h01 - h00) * (1.0 - fx) + (h11 - h10) * fx) / spacing;
-    (h, dh_dx, dh_dy)
+    let slope_x = ((h10 - h00) * (1.0 - fy) + (h11 - h01) * fy) / spacing;
+    let slope_y = ((h01 - h00) * (1.0 - fx) + (h11 - h10) * fx) / spacing;
+    let twist = (h11 - h10 - h01 + h00) / (spacing * spacing);
+    // Distances past the edge, m (zero on the map).
+    let ux = (gx_raw - gx) * spacing;
+    let uy = (gy_raw - gy) * spacing;
+    let (phi_x, dphi_x) = edge_fade(ux);
+    let (phi_y, dphi_y) = edge_fade(uy);
+    let height = h + slope_x * phi_x + slope_y * phi_y;
+    // On the map along x (u_x = 0), moving in x also moves the edge point along the y edge,
+    // whose slope s_y changes at the rate t; off the map along x, c_x stays put.
+    let dh_dx = slope_x * dphi_x + if ux == 0.0 { twist * phi_y } else { 0.0 };
+    let dh_dy = slope_y * dphi_y + if uy == 0.0 { twist * phi_x } else { 0.0 };
+    (height, dh_dx, dh_dy)
+}
+
+/// `(φ(u), φ'(u))` of the edge fade in [`height_and_slope`].
+fn edge_fade(u: f64) -> (f64, f64) {
+    let l = HEIGHT_MAP_EDGE_BLEND_M;
+    if u.abs() <= l {
+        (u - u * u.abs() / (2.0 * l), 1.0 - u.abs() / l)
+    } else {
+        (u.signum() * l / 2.0, 0.0)
+    }
 }
 
 #[cfg(test)]
@@ -290,6 +327,83 @@ mod tests {
             .unwrap()
             .query(&Vector3::new(1.0, 1.0, 1.0));
         assert!(q.normal.x < 0.0 && q.normal.z > 0.0);
+    }
+
+    /// A curved, twisted 5x4 map: `h = 0.1 + 0.3 x - 0.8 x^2 + 0.2 x y + 0.1 y^2` sampled at
+    /// 20 mm.
+    fn curved_map() -> (BodySurface, [f64; 2], [f64; 2]) {
+        let (nx, ny, spacing) = (5, 4, 0.02);
+        let origin = [-0.04, -0.03];
+        let heights = (0..nx * ny)
+            .map(|k| {
+                let x = origin[0] + (k % nx) as f64 * spacing;
+                let y = origin[1] + (k / nx) as f64 * spacing;
+                0.1 + 0.3 * x - 0.8 * x * x + 0.2 * x * y + 0.1 * y * y
+            })
+            .collect();
+        let spec = SurfaceSpec::HeightMap {
+            origin_m: origin,
+            spacing_m: spacing,
+            nx,
+            ny,
+            heights_m: heights,
+        };
+        let upper = [
+            origin[0] + (nx - 1) as f64 * spacing,
+            origin[1] + (ny - 1) as f64 * spacing,
+        ];
+        (BodySurface::from_spec(&spec).unwrap(), origin, upper)
+    }
+
+    fn height_and_slopes(surface: &BodySurface, x: f64, y: f64) -> (f64, f64, f64) {
+        match surface {
+            BodySurface::HeightMap {
+                origin_m,
+                spacing_m,
+                nx,
+                ny,
+                heights_m,
+            } => height_and_slope(origin_m, *spacing_m, *nx, *ny, heights_m, x, y),
+            BodySurface::Mesh(_) => unreachable!("a height map"),
+        }
+    }
+
+    #[test]
+    fn height_map_slopes_are_the_derivatives_of_its_height_on_and_off_the_map() {
+        let (surface, lo, hi) = curved_map();
+        let e = 1e-7;
+        // Inside cells, across the edges, in the fade, beyond it, and at the corners.
+        for x in [
+            -0.09, -0.06, -0.05, -0.031, -0.015, 0.005, 0.03, 0.05, 0.061, 0.1,
+        ] {
+            for y in [-0.08, -0.045, -0.02, 0.0, 0.015, 0.029, 0.04, 0.07, 0.09] {
+                let (_, sx, sy) = height_and_slopes(&surface, x, y);
+                let fd_x = (height_and_slopes(&surface, x + e, y).0
+                    - height_and_slopes(&surface, x - e, y).0)
+                    / (2.0 * e);
+                let fd_y = (height_and_slopes(&surface, x, y + e).0
+                    - height_and_slopes(&surface, x, y - e).0)
+                    / (2.0 * e);
+                assert!(
+                    (sx - fd_x).abs() < 1e-6,
+                    "x slope at ({x}, {y}): {sx} vs {fd_x}"
+                );
+                assert!(
+                    (sy - fd_y).abs() < 1e-6,
+                    "y slope at ({x}, {y}): {sy} vs {fd_y}"
+                );
+            }
+        }
+        // Continuous at the edge, and bounded far off it.
+        for y in [-0.02, 0.01] {
+            let inside = height_and_slopes(&surface, hi[0] - 1e-9, y);
+            let outside = height_and_slopes(&surface, hi[0] + 1e-9, y);
+            assert!((inside.0 - outside.0).abs() < 1e-8 && (inside.1 - outside.1).abs() < 1e-6);
+            let edge = height_and_slopes(&surface, lo[0], y);
+            let far = height_and_slopes(&surface, lo[0] - 1.0, y);
+            assert!((far.0 - edge.0).abs() <= edge.1.abs() * HEIGHT_MAP_EDGE_BLEND_M / 2.0 + 1e-12);
+            assert_eq!(far.1, 0.0);
+        }
     }
 
     #[test]

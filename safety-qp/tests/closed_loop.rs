@@ -82,3 +82,77 @@ fn reversing_spins_and_jumps_never_corner_the_filter() {
         600,
     );
 }
+
+/// Pushing into a curved, soft flank, sliding off the registered map and back up the flank:
+/// the surface-depth limit binds (the skin's spring stays far below the force limit) and every
+/// tick still gets a verified filtered step, never a fallback. Before the depth row followed
+/// the surface's own normal, the map's edge continued smoothly and the tick QP corrected the
+/// row for curvature, the linear row and the verifier's exact query disagreed and ticks fell
+/// back to a hold.
+#[test]
+fn pushing_down_a_curved_flank_and_off_the_map_keeps_verified_steps() {
+    // A cylinder of radius 0.12 m along y, top at z = 0.2 m, sampled every 10 mm over
+    // |x|, |y| <= 0.08 m (edge slope 0.89).
+    let (radius, axis_z, spacing, n) = (0.12f64, 0.08, 0.01, 17usize);
+    let origin = [-0.08, -0.08];
+    let heights = (0..n * n)
+        .map(|k| {
+            let x = origin[0] + (k % n) as f64 * spacing;
+            axis_z + (radius * radius - x * x).sqrt()
+        })
+        .collect();
+    let spec = SurfaceSpec::HeightMap {
+        origin_m: origin,
+        spacing_m: spacing,
+        nx: n,
+        ny: n,
+        heights_m: heights,
+    };
+    let skin = BodySurface::from_spec(&spec).unwrap();
+    let limits = Limits::default();
+    let mut filter = SafetyFilter::new(limits.clone(), FilterSettings::default()).unwrap();
+    let mut state = probe_at([0.03, 0.0, 0.21]);
+    state.surface = Some(spec);
+    let stiffness_n_m = 200.0;
+    let mut deepest = 0.0f64;
+    let mut furthest_x = 0.0f64;
+    for tick in 0..900 {
+        state.tick = tick;
+        let p = Vector3::from(state.measured_pose.position_m);
+        let touch = skin.query(&p);
+        let depth = (-touch.distance_m).max(0.0);
+        state.measured_wrench.force_n = (touch.normal * (stiffness_n_m * depth)).into();
+        // The supervisor reports a contact normal of its own (here: the true one).
+        state.contact_normal = Some(touch.normal.into());
+        // Down the flank toward x = 0.06 m, pressing hard and drifting along y off the map,
+        // then out past the map's x edge.
+        let goal_x = if tick < 450 { 0.06 } else { 0.12 };
+        let outward = 0.0008 * (goal_x - state.commanded_pose.position_m[0]).signum();
+        let decision = filter.tick(&state, &[outward, 0.0005, -0.003, 0.0, 0.0, 0.0]);
+        let command = decision
+            .command()
+            .unwrap_or_else(|| panic!("safe stop at tick {tick}: {:?}", decision.outcome));
+        assert!(
+            decision.fallback.is_none(),
+            "tick {tick} at {p:?}: {:?}",
+            decision.fallback
+        );
+        let end = Vector3::from(command.target().position_m);
+        let after = skin.query(&end).distance_m;
+        assert!(
+            after >= -limits.workspace.max_indentation_m - 1e-9,
+            "tick {tick}: {after}"
+        );
+        deepest = deepest.max(-after);
+        furthest_x = furthest_x.max(end.x);
+        state.previous_step = command.step();
+        state.commanded_pose = command.target();
+        state.measured_pose = command.target();
+    }
+    // The run did what it is for: the depth limit bound, and the probe left the map.
+    assert!(
+        deepest > limits.workspace.max_indentation_m - 0.001,
+        "{deepest}"
+    );
+    assert!(furthest_x > 0.09, "{furthest_x}");
+}

@@ -157,6 +157,12 @@ pub struct PolicyConfig {
     /// Lock-step only: a chunk becomes available this many ticks after its observation (the
     /// modelled inference latency; the tick loop waits for it, so a run is reproducible).
     pub lock_step_latency_ticks: u64,
+    /// Lock-step only: the longest wall time, s, the tick loop waits for a due chunk (and
+    /// preflight for the health check, at least 5 s) before a `policy/deadline` fault. Robot time stands
+    /// still meanwhile, so a slow policy (a large network on a CPU) changes how long a run
+    /// takes, not what it decides; this only catches a policy that hangs. In real time the
+    /// limits' `chunk_deadline_s` of robot time applies instead.
+    pub lock_step_wait_s: f64,
     /// Seed for policies that draw random numbers (the expert, noise of a network).
     pub seed: u64,
 }
@@ -169,6 +175,7 @@ impl Default for PolicyConfig {
             request_below_fraction: 0.5,
             freeze_steps: 3,
             lock_step_latency_ticks: 2,
+            lock_step_wait_s: 60.0,
             seed: 0,
         }
     }
@@ -428,6 +435,12 @@ impl SessionConfig {
         if p.lock_step_latency_ticks > 15 {
             return Err(bad("policy.lock_step_latency_ticks", "at most 15 (1 s)"));
         }
+        if !(p.lock_step_wait_s.is_finite()
+            && p.lock_step_wait_s > 0.0
+            && p.lock_step_wait_s <= 3600.0)
+        {
+            return Err(bad("policy.lock_step_wait_s", "must be in (0, 3600] s"));
+        }
         let t = &self.task;
         sim::TaskId::from_number(t.task).map_err(|e| bad("task.task", e.to_string()))?;
         if t.start_pose > 7 {
@@ -514,6 +527,14 @@ mod tests {
                 "policy.request_below_fraction",
             ),
             ("[policy]\nspec = \"\"", "policy.spec"),
+            (
+                "[policy]\nlock_step_wait_s = 0.0",
+                "policy.lock_step_wait_s",
+            ),
+            (
+                "[policy]\nlock_step_wait_s = nan",
+                "policy.lock_step_wait_s",
+            ),
             ("[robot]\nreflex_force_n = -1.0", "robot.reflex_force_n"),
             (
                 "[robot]\nconnect = \"tcp\"\nlock_step = true",

@@ -8,7 +8,7 @@
 //! anywhere a fault that stops the arm and waits for the operator.
 //!
 //! Modules: [`config`] (the session TOML), [`registration`] (body surface from a depth image),
-//! [`chunks`] (chunk scheduling and blending), [`inference`] (the policy thread), [`sensors`]
+//! [`chunks`] (chunk scheduling and blending), [`inference`] (the policy thread), [`live_view`] (streaming to a Rerun viewer), [`sensors`]
 //! (cameras and ultrasound; the virtual patient in simulation), [`state`] (states and
 //! transitions), [`operator`] (console and scripted operators), [`motion`] (scripted steps),
 //! [`scene`] (the simulated scene), [`session`] (the tick loop), [`setup`] (building a session
@@ -22,6 +22,7 @@ pub mod chunks;
 pub mod config;
 pub mod evaluation;
 pub mod inference;
+pub mod live_view;
 pub mod motion;
 pub mod operator;
 pub mod registration;

@@ -11,6 +11,7 @@ use crate::TICK_S;
 use crate::chunks::ChunkPlan;
 use crate::config::SessionConfig;
 use crate::inference::{InferenceError, InferenceWorker};
+use crate::live_view::{self, LiveView, LiveViewReport};
 use crate::motion::{self, StepLimits};
 use crate::operator::{Operator, OperatorCommand, StatusView};
 use crate::registration::{ArmMask, Region, RegisteredSurface};
@@ -18,8 +19,9 @@ use crate::robot_ns;
 use crate::sensors::{GroundTruth, Sensors};
 use crate::state::SupervisorState;
 use audit_logs::{
-    ChunkRecord, FaultRecord, LogLine, OperatorAction, RawImage, RobotStateRecord, SessionWriter,
-    StateTransition, TickMeasurements, TickOutcome, TickRecord, Time, VerifierVerdict,
+    ChunkRecord, Entry, FaultRecord, LogLine, OperatorAction, RawImage, RobotStateRecord,
+    SessionWriter, StateTransition, TickMeasurements, TickOutcome, TickRecord, Time,
+    VerifierVerdict,
 };
 use hw_ur7e::kinematics::pose_to_ur;
 use hw_ur7e::modes::{robot_mode, safety_mode};
@@ -195,6 +197,8 @@ pub struct SessionReport {
     pub max_true_force_n: Option<f64>,
     /// Body-surface registration.
     pub registration: Option<RegistrationReport>,
+    /// What the live view streamed (`--rerun-connect`), if there was one.
+    pub live_view: Option<LiveViewReport>,
     /// Robot time the session spanned, s.
     pub robot_time_s: f64,
     /// Wall time, s.
@@ -227,6 +231,8 @@ pub struct SessionParts {
     pub region: Region,
     /// Lock-step twin: chunks are waited for at their due tick.
     pub lock_step: bool,
+    /// Where the session's records are also streamed live (`--rerun-connect`).
+    pub live_view: Option<LiveView>,
 }
 
 /// Mutable state of the tick loop.
@@ -239,6 +245,7 @@ struct Run {
     kin: Ur7e,
     states: Receiver<RobotState>,
     writer: Arc<SessionWriter>,
+    live_view: Option<Arc<LiveView>>,
     recorder: Option<std::thread::JoinHandle<()>>,
     recorder_failed: Arc<AtomicBool>,
     worker: InferenceWorker,
@@ -304,6 +311,7 @@ pub fn run(parts: SessionParts) -> Result<SessionReport, SessionError> {
     let estimator = StiffnessEstimator::new(StiffnessConfig::default())
         .map_err(|e| SessionError::Limits(e.0))?;
     let writer = Arc::new(parts.writer);
+    let live_view = parts.live_view.map(Arc::new);
     let recorder_failed = Arc::new(AtomicBool::new(false));
     let source = if parts.lock_step {
         parts
@@ -316,6 +324,7 @@ pub fn run(parts: SessionParts) -> Result<SessionReport, SessionError> {
     let (states, recorder) = spawn_recorder(
         source,
         writer.clone(),
+        live_view.clone(),
         parts.config.audit.robot_state,
         parts.lock_step,
         recorder_failed.clone(),
@@ -335,6 +344,7 @@ pub fn run(parts: SessionParts) -> Result<SessionReport, SessionError> {
         states,
         driver: parts.driver,
         writer,
+        live_view,
         recorder: Some(recorder),
         recorder_failed,
         worker: parts.inference,
@@ -383,6 +393,8 @@ impl Run {
         if self.audit_failed {
             return;
         }
+        let entry = entry.into();
+        live_view::offer(self.live_view.as_deref(), &entry);
         // In lock-step the robot clock waits for us, so waiting for room in the queue costs
         // nothing; in real time a full queue is a fault (the arm stops), never a stall.
         let logged = if self.lock_step {
@@ -707,11 +719,16 @@ impl Run {
         self.worker
             .request(observation)
             .map_err(|e| format!("policy: {e}"))?;
+        // The first inference may warm a model up: at least 5 s either way.
+        let health_wait_s = if self.lock_step {
+            self.config.policy.lock_step_wait_s
+        } else {
+            self.limits.timing.chunk_deadline_s
+        }
+        .max(5.0);
         let reply = self
             .worker
-            .wait(Duration::from_secs_f64(
-                self.limits.timing.chunk_deadline_s.max(5.0),
-            ))
+            .wait(Duration::from_secs_f64(health_wait_s))
             .map_err(|e| format!("policy: {e}"))?
             .ok_or("policy did not answer the health check in time")?;
         self.log_plugin_output(reply.output);
@@ -1390,7 +1407,8 @@ impl Run {
             if self.tick < pending.observation_tick + self.config.policy.lock_step_latency_ticks {
                 return;
             }
-            self.worker.wait(Duration::from_secs_f64(deadline_s))
+            self.worker
+                .wait(Duration::from_secs_f64(self.config.policy.lock_step_wait_s))
         } else {
             self.worker.try_take()
         };
@@ -1403,11 +1421,19 @@ impl Run {
                     r.robot.timestamp_s - pending.robot_time_s > deadline_s
                 };
                 if late {
+                    let within = if self.lock_step {
+                        format!(
+                            "{} s of wall time (lock-step)",
+                            self.config.policy.lock_step_wait_s
+                        )
+                    } else {
+                        format!("{deadline_s} s")
+                    };
                     self.fault(
                         "policy",
                         "deadline",
                         format!(
-                            "no chunk for the observation of tick {} within {deadline_s} s",
+                            "no chunk for the observation of tick {} within {within}",
                             pending.observation_tick
                         ),
                     );
@@ -1669,6 +1695,10 @@ impl Run {
         if let Some(recorder) = self.recorder.take() {
             let _ = recorder.join();
         }
+        if let Some(view) = self.live_view.take() {
+            // The recorder has ended, so the tick loop holds the only reference.
+            self.report.live_view = Arc::try_unwrap(view).ok().map(LiveView::finish);
+        }
         let writer = Arc::try_unwrap(self.writer)
             .map_err(|_| SessionError::Audit("the audit writer is still shared".into()))?;
         // A writer that failed during the session (disk full) cannot write its end; the
@@ -1686,12 +1716,17 @@ impl Run {
     }
 }
 
+/// The live view shows every this-many-th robot state (50 Hz of the robot's 500 Hz: a smooth
+/// plot without crowding the tick records out of its queue).
+const LIVE_VIEW_ROBOT_STATE_EVERY: u64 = 10;
+
 /// The robot state recorder: logs every state package (blocking for room in lock-step, where
-/// the robot clock waits; refusing when full in real time, which then stops the arm) and passes
-/// each on to the tick loop.
+/// the robot clock waits; refusing when full in real time, which then stops the arm), offers
+/// some to the live view, and passes each on to the tick loop.
 fn spawn_recorder(
     source: Receiver<RobotState>,
     writer: Arc<SessionWriter>,
+    live_view: Option<Arc<LiveView>>,
     log_states: bool,
     lock_step: bool,
     failed: Arc<AtomicBool>,
@@ -1700,9 +1735,11 @@ fn spawn_recorder(
     let handle = std::thread::Builder::new()
         .name("robot-state-recorder".into())
         .spawn(move || {
+            let mut received = 0u64;
             while let Ok(s) = source.recv() {
+                received += 1;
                 if log_states && !failed.load(Ordering::Relaxed) {
-                    let record = RobotStateRecord {
+                    let record = Entry::from(RobotStateRecord {
                         robot_time_ns: robot_ns(s.timestamp_s),
                         q_rad: s.q,
                         qd_rad_s: s.qd,
@@ -1710,7 +1747,10 @@ fn spawn_recorder(
                         tcp_wrench: s.tcp_force,
                         robot_mode: s.robot_mode,
                         safety_mode: s.safety_mode,
-                    };
+                    });
+                    if received.is_multiple_of(LIVE_VIEW_ROBOT_STATE_EVERY) {
+                        live_view::offer(live_view.as_deref(), &record);
+                    }
                     let logged = if lock_step {
                         writer.log_wait(record)
                     } else {

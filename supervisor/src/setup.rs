@@ -3,6 +3,7 @@
 
 use crate::config::{Connect, SensorSource, SessionConfig};
 use crate::inference::InferenceWorker;
+use crate::live_view::LiveView;
 use crate::operator::Operator;
 use crate::scene::Scene;
 use crate::sensors::{GroundTruth, Sensors, SimSensors};
@@ -23,7 +24,7 @@ pub const LOCK_STEP_STALE_WALL_S: f64 = 2.0;
 #[derive(Debug, thiserror::Error)]
 #[error("{part}: {reason}")]
 pub struct SetupError {
-    /// `config`, `twin`, `driver`, `policy`, `audit`, `sensors`, `scene`.
+    /// `config`, `twin`, `driver`, `policy`, `audit`, `sensors`, `scene`, `live_view`.
     pub part: &'static str,
     /// Why.
     pub reason: String,
@@ -62,6 +63,8 @@ pub struct SetupOptions {
     pub sudden_motion: Option<sim::SuddenMotion>,
     /// Robot fault injection: the twin's own protective-stop force, N (embedded twin).
     pub twin_protective_force_n: Option<f64>,
+    /// Also stream the session live to the Rerun viewer at this address (`--rerun-connect`).
+    pub rerun_connect: Option<String>,
 }
 
 /// Builds a session: starts an embedded twin where configured, connects the driver, makes the
@@ -80,6 +83,10 @@ pub fn prepare(
             "V4L2 capture is not implemented in this build: only `source = \"sim\"` runs",
         ));
     }
+    let live_view = match &options.rerun_connect {
+        Some(address) => Some(LiveView::connect(address).map_err(|e| err("live_view", e.0))?),
+        None => None,
+    };
     let mut scene = Scene::from_config(&config, &tool).map_err(|e| err("scene", e))?;
     if let Some(motion) = options.sudden_motion {
         scene.patient.add_sudden_motion(motion);
@@ -208,6 +215,7 @@ pub fn prepare(
             scan_pose: scene.start_pose,
             region: scene.region,
             lock_step,
+            live_view,
             config,
         },
     })

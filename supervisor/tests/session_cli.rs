@@ -49,14 +49,19 @@ fn the_demo_reaches_the_view_and_its_log_verifies_and_replays() {
 
 #[test]
 fn bad_demo_and_eval_options_are_one_line_errors() {
-    for args in [
+    let mut cases = vec![
         vec!["demo", "--task", "9"],
         vec!["demo", "--subject", "alice"],
         vec!["demo", "--policy", "nonsense"],
         vec!["eval", "--policy", "hold", "--tasks", "0"],
         vec!["eval", "--policy", "hold", "--trials", "0"],
         vec!["run", "--config", "/nonexistent/session.toml"],
-    ] {
+    ];
+    if !cfg!(feature = "rerun") {
+        // Without the Rerun SDK there is no live view: refused before anything starts.
+        cases.push(vec!["demo", "--rerun-connect", "127.0.0.1:9876"]);
+    }
+    for args in cases {
         let (code, _, stderr) = usvla(&args);
         assert_eq!(code, 2, "{args:?}: {stderr}");
         assert_eq!(stderr.trim().lines().count(), 1, "{args:?}: {stderr}");

@@ -42,6 +42,9 @@ fn adversarial_policies_never_drive_the_twin_past_a_limit() {
                 &dir,
             );
             config.task.max_scan_s = 20.0;
+            // The late attack answers after 1.5 s of wall time: a missed deadline here, as it
+            // would be on the robot (a lock-step run would otherwise wait for it).
+            config.policy.lock_step_wait_s = 1.0;
             let options = SetupOptions {
                 sudden_motion: sudden.then_some(sim::SuddenMotion {
                     start_s: 8.0,

@@ -88,7 +88,9 @@ fn a_protective_stop_is_acknowledged_rearmed_and_retracted() {
 #[test]
 fn a_policy_that_stops_answering_is_a_clean_fault() {
     let dir = scratch("policy-silent");
-    let config = sim_config(4, "heldout-26.0", "adversarial:9:late", &dir);
+    let mut config = sim_config(4, "heldout-26.0", "adversarial:9:late", &dir);
+    // The late attack answers after 1.5 s of wall time; a lock-step run waits up to this long.
+    config.policy.lock_step_wait_s = 1.0;
     let run = run_monitored(config, SetupOptions::default()).unwrap();
     let faults = codes(&run);
     assert!(

@@ -34,6 +34,10 @@ pub struct DemoArgs {
     /// Also export the session as a Rerun recording to this file (build with `--features rerun`).
     #[arg(long)]
     pub rerun: Option<PathBuf>,
+    /// Also stream the session live to a Rerun viewer at HOST:PORT (its gRPC port, 9876 by
+    /// default; start one with `rerun`). Build with `--features rerun`.
+    #[arg(long, value_name = "ADDR")]
+    pub rerun_connect: Option<String>,
     /// Which of the protocol's eight start poses to begin from.
     #[arg(long, default_value_t = 0)]
     pub start_pose: usize,
@@ -80,12 +84,11 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<ExitCode> {
     );
     let factory =
         |spec: &str| crate::commands::policy::policy_from_spec(spec).map_err(|e| format!("{e:#}"));
-    let prepared = prepare(
-        config,
-        &factory,
-        Box::new(operator),
-        &SetupOptions::default(),
-    )?;
+    let options = SetupOptions {
+        rerun_connect: args.rerun_connect.clone(),
+        ..SetupOptions::default()
+    };
+    let prepared = prepare(config, &factory, Box::new(operator), &options)?;
     let audit_path = prepared.audit_path.clone();
     let report = supervisor::session::run(prepared.parts)?;
     if let Some(twin) = prepared.twin {
@@ -160,6 +163,19 @@ pub fn print_report(out: &mut dyn std::io::Write, report: &SessionReport) -> std
             r.points_used,
             r.rms_error_mm.unwrap_or(f64::NAN),
             r.max_error_mm.unwrap_or(f64::NAN)
+        )?;
+    }
+    if let Some(v) = &report.live_view {
+        writeln!(
+            out,
+            "  live view            {}: {} records sent, {} left out (queue full), {} failed{}",
+            v.address,
+            v.entries_sent,
+            v.entries_dropped,
+            v.entries_failed,
+            v.first_error
+                .as_ref()
+                .map_or_else(String::new, |e| format!(" ({e})"))
         )?;
     }
     for f in report.faults.iter().take(5) {

@@ -16,6 +16,10 @@ pub struct RunArgs {
     /// Session config (TOML; see `configs/sim.toml` and `configs/trial.example.toml`).
     #[arg(long)]
     pub config: PathBuf,
+    /// Also stream the session live to a Rerun viewer at HOST:PORT (its gRPC port, 9876 by
+    /// default; start one with `rerun`). Build with `--features rerun`.
+    #[arg(long, value_name = "ADDR")]
+    pub rerun_connect: Option<String>,
 }
 
 /// Runs one session.
@@ -31,6 +35,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         |spec: &str| crate::commands::policy::policy_from_spec(spec).map_err(|e| format!("{e:#}"));
     let options = SetupOptions {
         config_text: Some(text),
+        rerun_connect: args.rerun_connect.clone(),
         ..SetupOptions::default()
     };
     let prepared = prepare(config, &factory, Box::new(operator), &options)?;
