@@ -1,17 +1,19 @@
 #!/usr/bin/env bash
 # The `rerun` cargo feature (issue 5, and `--rerun-connect` of issue 8), run by `.ci/run`:
-# - the feature's own tests in `audit-logs` (export, memory sink, live sink);
+# - clippy on the code behind the feature, and its tests in `audit-logs` (a synthetic and a
+#   real-filter session exported, what a memory sink receives);
 # - the `rerun` command of the PyPI `rerun-sdk` package loads and verifies the `.rrd` that
 #   `usvla audit export --rerun` writes from a session (full-size images), and shows what
 #   Rerun's own MCAP importer makes of the session file itself;
 # - `usvla demo --rerun-connect` streams a whole session live to a Rerun gRPC server, which
 #   saves what arrives; the saved recording holds the session's entities.
-# The feature's dependencies take about 20 minutes to build clean on two cores; CI keeps them
-# in its warm target directory.
+# Its dependencies take about 35 minutes to build clean on two cores (release build, release
+# test and clippy configurations); CI keeps them in its warm target directory.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-target}"
 USVLA="$CARGO_TARGET_DIR/release/usvla"
+cargo clippy --quiet -p supervisor -p audit-logs --features supervisor/rerun --all-targets -- -D warnings
 cargo build --quiet --release -p supervisor --features rerun
 cargo test --quiet --release -p audit-logs --features rerun --test rerun_export
 

@@ -1057,12 +1057,23 @@ pub struct RrdExport {
     pub read_problem: Option<String>,
 }
 
-/// Reads a session and logs every record into `sink` (which it does not finish). Returns the
-/// messages read, exported and undecodable, the attachments exported, and how reading ended.
-pub fn export_into(
-    path: &Path,
-    sink: &mut RerunSink,
-) -> Result<(u64, u64, BTreeMap<String, u64>, u64, ReadEnd), AuditError> {
+/// What [`export_into`] read and logged.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Exported {
+    /// Messages read from the session.
+    pub read: u64,
+    /// Messages shown in the recording.
+    pub exported: u64,
+    /// Messages that could not be decoded, by reason.
+    pub undecodable: BTreeMap<String, u64>,
+    /// Attachments shown as documents.
+    pub attachments: u64,
+    /// How reading ended.
+    pub end: ReadEnd,
+}
+
+/// Reads a session and logs every record into `sink` (which it does not finish).
+pub fn export_into(path: &Path, sink: &mut RerunSink) -> Result<Exported, AuditError> {
     let mut read = 0u64;
     let mut exported = 0u64;
     let mut attachments = 0u64;
@@ -1111,7 +1122,13 @@ pub fn export_into(
     if let Some(e) = failure.into_inner() {
         return Err(e);
     }
-    Ok((read, exported, undecodable, attachments, end))
+    Ok(Exported {
+        read,
+        exported,
+        undecodable,
+        attachments,
+        end,
+    })
 }
 
 /// Exports the session at `path` to a new `.rrd` file `out` (which must not exist).
@@ -1130,7 +1147,13 @@ pub fn export_rrd(path: &Path, out: &Path) -> Result<RrdExport, AuditError> {
         )));
     }
     let mut sink = RerunSink::save(out)?;
-    let (read, exported, undecodable, attachments, end) = export_into(path, &mut sink)?;
+    let Exported {
+        read,
+        exported,
+        undecodable,
+        attachments,
+        end,
+    } = export_into(path, &mut sink)?;
     let rows = sink.rows_per_entity().clone();
     sink.finish()?;
     let rrd_bytes = std::fs::metadata(out)

@@ -110,9 +110,9 @@ fn what_the_sink_counts_is_what_reaches_the_stream() {
     let dir = tempfile::tempdir().unwrap();
     let session = write_small(dir.path(), "s.mcap", 40);
     let (mut sink, storage) = memory_sink();
-    let (read, exported, undecodable, _, _) = export_into(&session, &mut sink).unwrap();
-    assert!(undecodable.is_empty());
-    assert!(exported > 0 && exported <= read);
+    let result = export_into(&session, &mut sink).unwrap();
+    assert!(result.undecodable.is_empty());
+    assert!(result.exported > 0 && result.exported <= result.read);
     let counted = sink.rows_per_entity().clone();
     sink.finish().unwrap();
     let received = rows_in(&storage);
