@@ -38,14 +38,7 @@ fn a_frozen_ultrasound_stops_the_arm_and_the_log_verifies() {
         ..SetupOptions::default()
     };
     let run = run_monitored(config, options).unwrap();
-    assert!(
-        codes(&run).contains(&"sensor/ultrasound_stale".to_string()),
-        "{:?}",
-        codes(&run)
-    );
-    assert_eq!(run.report.final_state, "done");
-    let v = verify(&run.audit_path, &VerifyOptions::default()).unwrap();
-    assert_eq!(v.status, VerifyStatus::Verified);
+    assert_faulted_then_done(&run, |c| c == "sensor/ultrasound_stale");
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -74,14 +67,7 @@ fn a_protective_stop_is_acknowledged_rearmed_and_retracted() {
         ..SetupOptions::default()
     };
     let run = run_monitored(config, options).unwrap();
-    let faults = codes(&run);
-    assert!(
-        faults.iter().any(|c| c == "driver/protective_stop"),
-        "{faults:?}"
-    );
-    assert_eq!(run.report.final_state, "done");
-    let v = verify(&run.audit_path, &VerifyOptions::default()).unwrap();
-    assert_eq!(v.status, VerifyStatus::Verified);
+    assert_faulted_then_done(&run, |c| c == "driver/protective_stop");
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -92,14 +78,7 @@ fn a_policy_that_stops_answering_is_a_clean_fault() {
     // The late attack answers after 1.5 s of wall time; a lock-step run waits up to this long.
     config.policy.lock_step_wait_s = 1.0;
     let run = run_monitored(config, SetupOptions::default()).unwrap();
-    let faults = codes(&run);
-    assert!(
-        faults.iter().any(|c| c.starts_with("policy/")),
-        "{faults:?}"
-    );
-    assert_eq!(run.report.final_state, "done");
-    let v = verify(&run.audit_path, &VerifyOptions::default()).unwrap();
-    assert_eq!(v.status, VerifyStatus::Verified);
+    assert_faulted_then_done(&run, |c| c.starts_with("policy/"));
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -117,9 +96,13 @@ impl SinceMotion {
     }
 }
 
-/// The session's log verifies: chain, signatures and completeness, every decision up to the
-/// fault and after it.
-fn assert_log_holds(run: &Monitored) {
+/// The run had a fault that `expected` accepts, went on to `done` (safe stop, acknowledgement,
+/// retract), and its log verifies: chain, signatures and completeness, every decision up to
+/// the fault and after it.
+fn assert_faulted_then_done(run: &Monitored, expected: impl Fn(&str) -> bool) {
+    let faults = codes(run);
+    assert!(faults.iter().any(|c| expected(c)), "{faults:?}");
+    assert_eq!(run.report.final_state, "done");
     let v = verify(&run.audit_path, &VerifyOptions::default()).unwrap();
     assert_eq!(v.status, VerifyStatus::Verified, "{v:?}");
 }
@@ -138,13 +121,7 @@ fn a_lost_rtde_connection_stops_the_session_and_the_log_verifies() {
     };
     let run = run_monitored_with(config, SetupOptions::default(), &builtin, &inject).unwrap();
     assert!(cut.load(Ordering::Relaxed), "the cable was never cut");
-    let faults = codes(&run);
-    assert!(
-        faults.iter().any(|c| c.starts_with("driver/")),
-        "{faults:?}"
-    );
-    assert_eq!(run.report.final_state, "done");
-    assert_log_holds(&run);
+    assert_faulted_then_done(&run, |c| c.starts_with("driver/"));
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -172,20 +149,14 @@ fn an_ft_spike_trips_the_reflex_and_the_arm_retracts() {
         spike_from.lock().unwrap().is_some(),
         "the probe never touched"
     );
-    let faults = codes(&run);
-    assert!(
-        faults
-            .iter()
-            .any(|c| c == "driver/force_reflex" || c == "driver/program_stop"),
-        "{faults:?}"
-    );
-    assert_eq!(run.report.final_state, "done");
+    assert_faulted_then_done(&run, |c| {
+        c == "driver/force_reflex" || c == "driver/program_stop"
+    });
     assert!(
         run.world.force_n < 20.0 + FORCE_TOLERANCE_N,
         "{}",
         run.world.force_n
     );
-    assert_log_holds(&run);
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -201,10 +172,7 @@ fn an_ft_bias_drift_in_free_space_is_a_sensor_fault() {
         }
     };
     let run = run_monitored_with(config, SetupOptions::default(), &builtin, &inject).unwrap();
-    let faults = codes(&run);
-    assert!(faults.iter().any(|c| c == "sensor/ft_bias"), "{faults:?}");
-    assert_eq!(run.report.final_state, "done");
-    assert_log_holds(&run);
+    assert_faulted_then_done(&run, |c| c == "sensor/ft_bias");
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -260,13 +228,7 @@ fn a_killed_policy_process_is_a_policy_fault_and_the_arm_retracts() {
     };
     let run = run_monitored_with(config, SetupOptions::default(), &factory, &inject).unwrap();
     assert!(killed.load(Ordering::Relaxed), "never killed");
-    let faults = codes(&run);
-    assert!(
-        faults.iter().any(|c| c.starts_with("policy/")),
-        "{faults:?}"
-    );
-    assert_eq!(run.report.final_state, "done");
-    assert_log_holds(&run);
+    assert_faulted_then_done(&run, |c| c.starts_with("policy/"));
     std::fs::remove_dir_all(&dir).ok();
 }
 
