@@ -279,17 +279,21 @@ impl SafetyFilter {
                     dphi_rad: [x[3] / MM, x[4] / MM, x[5] / MM],
                 }
             };
-            let shortfall_mm = depth_shortfall_mm(situation, &self.limits, &filtered);
-            let needs_another = shortfall_mm
-                .is_some_and(|(short, margin_left)| short > correction_mm && margin_left < short);
-            if !needs_another || attempt == SURFACE_RESOLVES {
-                decision.filtered = Some(filtered);
-                return Some(filtered);
-            }
-            if let Some((short, _)) = shortfall_mm {
-                correction_mm = short + SURFACE_CORRECTION_PAD_MM;
+            match depth_shortfall_mm(situation, &self.limits, &filtered) {
+                Some((short, margin_left))
+                    if attempt < SURFACE_RESOLVES
+                        && short > correction_mm
+                        && margin_left < short =>
+                {
+                    correction_mm = short + SURFACE_CORRECTION_PAD_MM;
+                }
+                _ => {
+                    decision.filtered = Some(filtered);
+                    return Some(filtered);
+                }
             }
         }
+        // The last attempt always returns above.
         None
     }
 

@@ -51,5 +51,5 @@ pub use request::{
 };
 pub use state::{FilterState, JointState, StiffnessBounds, Wrench};
 pub use stiffness::{StiffnessConfig, StiffnessError, StiffnessEstimator};
-pub use surface::{BodySurface, SurfaceError, SurfaceQuery, SurfaceSpec};
+pub use surface::{BodySurface, HEIGHT_MAP_EDGE_BLEND_M, SurfaceError, SurfaceQuery, SurfaceSpec};
 pub use verifier::{LimitKind, LimitMargin, Verification, VerifiedCommand, check_step};

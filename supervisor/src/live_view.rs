@@ -33,7 +33,7 @@ pub struct LiveViewReport {
     pub entries_sent: u64,
     /// Entries left out of the view because its queue was full (never out of the audit log).
     pub entries_dropped: u64,
-    /// Entries the Rerun sink refused, and the first reason.
+    /// Entries the Rerun sink refused.
     pub entries_failed: u64,
     /// The first error of the sink, if any (a failed entry or the final flush).
     pub first_error: Option<String>,
@@ -50,6 +50,9 @@ mod imp {
     use std::sync::atomic::{AtomicU64, Ordering};
     use std::sync::mpsc::{Receiver, Sender, SyncSender, TrySendError, channel, sync_channel};
     use std::time::Duration;
+
+    /// Time for the thread to drain its queue, on top of the flush timeout, s.
+    const FINISH_MARGIN_S: f64 = 5.0;
 
     /// A session's live stream to a Rerun viewer (see the module doc).
     pub struct LiveView {
@@ -106,7 +109,8 @@ mod imp {
                 report,
             } = self;
             drop(queue);
-            let wait = Duration::from_secs_f64(LIVE_VIEW_FLUSH_TIMEOUT_S + 5.0);
+            // The thread still turns what is queued into rows before its flush starts.
+            let wait = Duration::from_secs_f64(LIVE_VIEW_FLUSH_TIMEOUT_S + FINISH_MARGIN_S);
             let received = match report.into_inner() {
                 Ok(report) => report.recv_timeout(wait).ok(),
                 Err(_) => None,

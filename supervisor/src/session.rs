@@ -393,15 +393,13 @@ impl Run {
         if self.audit_failed {
             return;
         }
-        let entry = entry.into();
-        live_view::offer(self.live_view.as_deref(), &entry);
-        // In lock-step the robot clock waits for us, so waiting for room in the queue costs
-        // nothing; in real time a full queue is a fault (the arm stops), never a stall.
-        let logged = if self.lock_step {
-            self.writer.log_wait(entry)
-        } else {
-            self.writer.log(entry)
-        };
+        let logged = record(
+            &self.writer,
+            self.live_view.as_deref(),
+            self.lock_step,
+            entry.into(),
+            true,
+        );
         if let Err(e) = logged {
             self.audit_failed = true;
             self.driver.stop();
@@ -1716,6 +1714,26 @@ impl Run {
     }
 }
 
+/// Hands `entry` to the audit writer and, when `shown`, offers a copy to the live view. In
+/// lock-step the robot clock waits for us, so waiting for room in the writer's queue costs
+/// nothing; in real time a full queue is refused (an audit fault: the arm stops), never a stall.
+fn record(
+    writer: &SessionWriter,
+    live_view: Option<&LiveView>,
+    lock_step: bool,
+    entry: Entry,
+    shown: bool,
+) -> Result<(), audit_logs::LogError> {
+    if shown {
+        live_view::offer(live_view, &entry);
+    }
+    if lock_step {
+        writer.log_wait(entry)
+    } else {
+        writer.log(entry)
+    }
+}
+
 /// The live view shows every this-many-th robot state (50 Hz of the robot's 500 Hz: a smooth
 /// plot without crowding the tick records out of its queue).
 const LIVE_VIEW_ROBOT_STATE_EVERY: u64 = 10;
@@ -1739,7 +1757,7 @@ fn spawn_recorder(
             while let Ok(s) = source.recv() {
                 received += 1;
                 if log_states && !failed.load(Ordering::Relaxed) {
-                    let record = Entry::from(RobotStateRecord {
+                    let state = Entry::from(RobotStateRecord {
                         robot_time_ns: robot_ns(s.timestamp_s),
                         q_rad: s.q,
                         qd_rad_s: s.qd,
@@ -1748,14 +1766,8 @@ fn spawn_recorder(
                         robot_mode: s.robot_mode,
                         safety_mode: s.safety_mode,
                     });
-                    if received.is_multiple_of(LIVE_VIEW_ROBOT_STATE_EVERY) {
-                        live_view::offer(live_view.as_deref(), &record);
-                    }
-                    let logged = if lock_step {
-                        writer.log_wait(record)
-                    } else {
-                        writer.log(record)
-                    };
+                    let shown = received.is_multiple_of(LIVE_VIEW_ROBOT_STATE_EVERY);
+                    let logged = record(&writer, live_view.as_deref(), lock_step, state, shown);
                     if logged.is_err() {
                         failed.store(true, Ordering::Relaxed);
                     }
