@@ -531,6 +531,7 @@ fn verified_commands_from_the_safety_filter_move_the_arm() {
                 upper_rad: std::array::from_fn(|i| limits[i].upper_rad),
             },
             contact_normal: None,
+            normal_bound: safety_qp::NormalBound::Exact,
             stiffness: StiffnessBounds {
                 lower_n_m: 200.0,
                 upper_n_m: 2000.0,

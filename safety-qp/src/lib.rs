@@ -49,7 +49,7 @@ pub use request::{
     FilterRequest, FilterResponse, Nominal, ReplayMismatch, process_line, replay, replay_view,
     schemas,
 };
-pub use state::{FilterState, JointState, StiffnessBounds, Wrench};
+pub use state::{FilterState, JointState, NormalBound, StiffnessBounds, Wrench};
 pub use stiffness::{StiffnessConfig, StiffnessError, StiffnessEstimator};
 pub use surface::{BodySurface, HEIGHT_MAP_EDGE_BLEND_M, SurfaceError, SurfaceQuery, SurfaceSpec};
 pub use verifier::{LimitKind, LimitMargin, Verification, VerifiedCommand, check_step};

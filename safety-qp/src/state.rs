@@ -52,6 +52,32 @@ impl Default for StiffnessBounds {
     }
 }
 
+/// How far the skin-normal estimate the filter uses (`contact_normal`, else the surface's own
+/// normal at the commanded position) may be from the true skin normal.
+///
+/// With a bound `δ` the tilt limit is enforced as `θ_max - δ` about the estimate, so the true
+/// tilt stays within `θ_max` (spherical triangle inequality: `∠(z, n) <= ∠(z, n̂) + ∠(n̂, n)`).
+/// The bound grows with travel from the commanded position, because the normal turns with the
+/// surface's curvature. Far from the skin the reference is the vertical, which needs no bound.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, JsonSchema, Default)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum NormalBound {
+    /// The estimate is the true normal (a surface known exactly, e.g. a test rig).
+    Exact,
+    /// `∠(n̂, n) <= error_rad` at the commanded position, plus `growth_rad_per_m` per metre
+    /// of travel away from it.
+    Within {
+        /// Bound at the commanded position, rad.
+        error_rad: f64,
+        /// Growth of the bound per metre of travel (a curvature bound), rad/m.
+        growth_rad_per_m: f64,
+    },
+    /// No bound (the skin there was never observed): no tilt and no lateral motion near the
+    /// skin, only slow motion along the probe axis (approach, retract) and holding still.
+    #[default]
+    Unknown,
+}
+
 /// The filter's input state at one tick.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
@@ -76,6 +102,9 @@ pub struct FilterState {
     /// Outward skin normal estimate at the contact, base frame (need not be unit).
     #[serde(default)]
     pub contact_normal: Option<[f64; 3]>,
+    /// Bound on the error of the skin-normal estimate (absent: unknown).
+    #[serde(default)]
+    pub normal_bound: NormalBound,
     /// Contact stiffness bounds.
     #[serde(default)]
     pub stiffness: StiffnessBounds,
@@ -132,6 +161,17 @@ impl FilterState {
             && (!finite(&n) || n.iter().map(|v| v * v).sum::<f64>() < 1e-12)
         {
             return Some("contact_normal must be finite and non-zero".into());
+        }
+        if let NormalBound::Within {
+            error_rad,
+            growth_rad_per_m,
+        } = self.normal_bound
+            && !(error_rad.is_finite()
+                && error_rad >= 0.0
+                && growth_rad_per_m.is_finite()
+                && growth_rad_per_m >= 0.0)
+        {
+            return Some("normal_bound must be finite and non-negative".into());
         }
         let k = &self.stiffness;
         if !(k.lower_n_m.is_finite()

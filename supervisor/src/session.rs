@@ -925,6 +925,7 @@ impl Run {
                 upper_rad: std::array::from_fn(|i| limits[i].upper_rad),
             },
             contact_normal: r.normal.map(Into::into),
+            normal_bound: safety_qp::NormalBound::Exact,
             stiffness: self.estimator.bounds(),
             surface: self.surface.as_ref().map(|(_, spec)| spec.clone()),
             scanning: in_contact

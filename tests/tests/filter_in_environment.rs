@@ -35,6 +35,7 @@ fn state(
             upper_rad: [6.0; 6],
         },
         contact_normal: Some([0.0, 0.0, 1.0]),
+        normal_bound: safety_qp::NormalBound::Exact,
         stiffness,
         surface: None,
         scanning: false,

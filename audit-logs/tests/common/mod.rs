@@ -308,6 +308,7 @@ pub fn request(
                 upper_rad: [3.0; 6],
             },
             contact_normal: None,
+            normal_bound: safety_qp::NormalBound::Exact,
             stiffness: safety_qp::StiffnessBounds::default(),
             surface,
             scanning: false,

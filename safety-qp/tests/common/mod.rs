@@ -40,6 +40,7 @@ pub fn probe_at(position: [f64; 3]) -> FilterState {
             upper_rad: [3.0; 6],
         },
         contact_normal: None,
+        normal_bound: safety_qp::NormalBound::Exact,
         stiffness: StiffnessBounds::default(),
         surface: Some(flat_skin()),
         scanning: false,
