@@ -163,6 +163,9 @@ pub struct PolicyConfig {
     /// takes, not what it decides; this only catches a policy that hangs. In real time the
     /// limits' `chunk_deadline_s` of robot time applies instead.
     pub lock_step_wait_s: f64,
+    /// Robot time of consecutive ticks on a fallback (hold or retract instead of the filtered
+    /// step) after which the supervisor faults, retracts and hands over to the operator, s.
+    pub max_fallback_s: f64,
     /// Seed for policies that draw random numbers (the expert, noise of a network).
     pub seed: u64,
 }
@@ -176,6 +179,7 @@ impl Default for PolicyConfig {
             freeze_steps: 3,
             lock_step_latency_ticks: 2,
             lock_step_wait_s: 60.0,
+            max_fallback_s: 1.0,
             seed: 0,
         }
     }
@@ -248,6 +252,41 @@ impl Default for TaskConfig {
     }
 }
 
+/// `[survey]`: the pre-scan sweep of the wrist depth camera and the skin-normal confidence
+/// map built from it (module `survey`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SurveyConfig {
+    /// Horizontal offsets of the viewpoints from the ready pose, m; the wrist camera's depth
+    /// is taken at the ready pose and at each of them (the last one, at the ready pose again,
+    /// leaves the probe above the approach target).
+    pub offsets_m: Vec<[f64; 2]>,
+    /// Height of the probe face above the registered skin at a viewpoint, at least, m.
+    pub clearance_m: f64,
+    /// Radius around the approach target's skin point that must have a bounded normal in
+    /// every cell before the approach, m (the probe face and a chunk's travel).
+    pub required_radius_m: f64,
+    /// Rotation tolerance of the depth cameras' extrinsic calibration, deg.
+    pub calibration_deg: f64,
+    /// Largest turn of the skin normal with breathing, deg.
+    pub breathing_deg: f64,
+    /// Depth noise floor of the cameras, m.
+    pub depth_noise_m: f64,
+}
+
+impl Default for SurveyConfig {
+    fn default() -> Self {
+        Self {
+            offsets_m: vec![[0.04, 0.0], [0.0, 0.04], [-0.04, 0.0], [0.0, -0.04], [0.0, 0.0]],
+            clearance_m: 0.07,
+            required_radius_m: 0.02,
+            calibration_deg: 1.0,
+            breathing_deg: 2.0,
+            depth_noise_m: 0.0005,
+        }
+    }
+}
+
 /// `[operator]`: who is at the console.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -296,6 +335,8 @@ pub struct SessionConfig {
     pub audit: AuditConfig,
     /// The task.
     pub task: TaskConfig,
+    /// The pre-scan survey.
+    pub survey: SurveyConfig,
     /// The operator.
     pub operator: OperatorConfig,
 }
@@ -440,6 +481,40 @@ impl SessionConfig {
             && p.lock_step_wait_s <= 3600.0)
         {
             return Err(bad("policy.lock_step_wait_s", "must be in (0, 3600] s"));
+        }
+        if !(p.max_fallback_s.is_finite() && p.max_fallback_s > 0.0 && p.max_fallback_s <= 60.0)
+        {
+            return Err(bad("policy.max_fallback_s", "must be in (0, 60] s"));
+        }
+        let v = &self.survey;
+        if v.offsets_m.len() > 16
+            || v
+                .offsets_m
+                .iter()
+                .flatten()
+                .any(|o| !(o.is_finite() && o.abs() <= 0.15))
+        {
+            return Err(bad(
+                "survey.offsets_m",
+                "at most 16 offsets, each within 0.15 m",
+            ));
+        }
+        if !(v.clearance_m.is_finite() && (0.03..=0.3).contains(&v.clearance_m)) {
+            return Err(bad("survey.clearance_m", "must be within 0.03..=0.3 m"));
+        }
+        if !(v.required_radius_m.is_finite() && (0.0..=0.1).contains(&v.required_radius_m)) {
+            return Err(bad("survey.required_radius_m", "must be within 0..=0.1 m"));
+        }
+        for (field, value) in [
+            ("survey.calibration_deg", v.calibration_deg),
+            ("survey.breathing_deg", v.breathing_deg),
+        ] {
+            if !(value.is_finite() && (0.0..=20.0).contains(&value)) {
+                return Err(bad(field, "must be within 0..=20 deg"));
+            }
+        }
+        if !(v.depth_noise_m.is_finite() && (0.0..=0.01).contains(&v.depth_noise_m)) {
+            return Err(bad("survey.depth_noise_m", "must be within 0..=0.01 m"));
         }
         let t = &self.task;
         sim::TaskId::from_number(t.task).map_err(|e| bad("task.task", e.to_string()))?;

@@ -31,6 +31,7 @@ pub mod sensors;
 pub mod session;
 pub mod setup;
 pub mod state;
+pub mod survey;
 
 /// Supervisor tick rate, Hz (DESIGN.md section 3).
 pub const TICK_HZ: f64 = 15.0;

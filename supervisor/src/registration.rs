@@ -23,8 +23,12 @@ const MIN_POINTS: usize = 60;
 pub const COVERAGE_CELL_M: f64 = 0.005;
 /// Largest distance between neighbouring pixels' points on one surface, m.
 pub const MAX_NEIGHBOUR_GAP_M: f64 = 0.02;
-/// Smallest vertical component of the normal of a point kept as skin (60 degrees from vertical).
+/// Smallest vertical component of the normal of a point the side camera keeps as skin (60
+/// degrees from vertical: the side camera sees the flank at grazing angles).
 pub const MIN_UPWARD_NORMAL: f64 = 0.5;
+/// Smallest vertical component of the normal of a point the wrist camera keeps as skin (78
+/// degrees from vertical: it looks at the flank along the probe axis).
+pub const WRIST_MIN_UPWARD_NORMAL: f64 = 0.2;
 
 /// Why a registration failed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -179,19 +183,19 @@ impl Region {
         }
     }
 
-    fn contains(&self, x: f64, y: f64) -> bool {
+    pub(crate) fn contains(&self, x: f64, y: f64) -> bool {
         (x - self.centre_m[0]).abs() <= self.half_extent_m[0]
             && (y - self.centre_m[1]).abs() <= self.half_extent_m[1]
     }
 
     /// Cells of [`COVERAGE_CELL_M`] along x and y.
-    fn cells(&self) -> (usize, usize) {
+    pub(crate) fn cells(&self) -> (usize, usize) {
         let n = |h: f64| ((2.0 * h / COVERAGE_CELL_M).ceil() as usize).max(1);
         (n(self.half_extent_m[0]), n(self.half_extent_m[1]))
     }
 
     /// Index of the coverage cell holding `(x, y)`.
-    fn cell_of(&self, x: f64, y: f64) -> Option<usize> {
+    pub(crate) fn cell_of(&self, x: f64, y: f64) -> Option<usize> {
         let (nx, ny) = self.cells();
         let fx = (x - self.centre_m[0] + self.half_extent_m[0]) / COVERAGE_CELL_M;
         let fy = (y - self.centre_m[1] + self.half_extent_m[1]) / COVERAGE_CELL_M;
@@ -200,7 +204,7 @@ impl Region {
     }
 
     /// Centre of coverage cell `index`.
-    fn cell_centre(&self, index: usize) -> (f64, f64) {
+    pub(crate) fn cell_centre(&self, index: usize) -> (f64, f64) {
         let (nx, _) = self.cells();
         (
             self.centre_m[0] - self.half_extent_m[0]
@@ -257,6 +261,22 @@ impl ArmMask<'_> {
     }
 }
 
+/// The points of a depth frame inside `region` whose normal has a vertical component of at
+/// least `min_up` and that are not on the arm (where a mask is given): the candidate skin
+/// points of one view.
+pub fn skin_points(
+    frame: &DepthFrame,
+    region: &Region,
+    arm: Option<&ArmMask>,
+    min_up: f64,
+) -> Result<Vec<[f64; 3]>, RegistrationError> {
+    Ok(frame
+        .upward_points(min_up)?
+        .into_iter()
+        .filter(|p| region.contains(p[0], p[1]) && !arm.is_some_and(|m| m.covers(p)))
+        .collect())
+}
+
 /// The fitted skin surface.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RegisteredSurface {
@@ -294,12 +314,7 @@ impl RegisteredSurface {
         region: Region,
         arm: Option<&ArmMask>,
     ) -> Result<Self, RegistrationError> {
-        let points: Vec<[f64; 3]> = frame
-            .upward_points(MIN_UPWARD_NORMAL)?
-            .into_iter()
-            .filter(|p| region.contains(p[0], p[1]) && !arm.is_some_and(|m| m.covers(p)))
-            .collect();
-        Self::fit_points(&points, region)
+        Self::fit_points(&skin_points(frame, &region, arm, MIN_UPWARD_NORMAL)?, region)
     }
 
     /// Fits the surface to base-frame points (those outside `region` are ignored).

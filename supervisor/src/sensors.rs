@@ -11,6 +11,28 @@ use sim::{ImageRenderer, SuccessCriteria, SuccessTracker, Task, VirtualPatient};
 
 /// Side depth camera resolution, px (square): finer than the 224 px policy images.
 pub const DEPTH_SIZE: usize = 448;
+/// Wrist depth camera resolution, px (square): at the survey's 0.15-0.2 m range a pixel spans
+/// about 1 mm of skin, finer than the side camera's 2-3 mm.
+pub const WRIST_DEPTH_SIZE: usize = 192;
+
+/// Which depth camera.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DepthView {
+    /// The fixed side camera.
+    Side,
+    /// The camera on the probe holder.
+    Wrist,
+}
+
+impl DepthView {
+    /// Smallest vertical component of a skin point's normal this camera's points keep.
+    pub fn min_upward_normal(self) -> f64 {
+        match self {
+            Self::Side => crate::registration::MIN_UPWARD_NORMAL,
+            Self::Wrist => crate::registration::WRIST_MIN_UPWARD_NORMAL,
+        }
+    }
+}
 
 /// The images of one observation.
 #[derive(Clone, Debug, PartialEq)]
@@ -39,9 +61,14 @@ pub struct SensorError {
 pub trait Sensors: Send {
     /// The images for an observation with the probe at `tcp` (measured) at `robot_time_s`.
     fn frames(&mut self, tcp: &Isometry3<f64>, robot_time_s: f64) -> Result<Frames, SensorError>;
-    /// One depth frame of the side depth camera, for body-surface registration.
-    fn depth(&mut self, tcp: &Isometry3<f64>, robot_time_s: f64)
-    -> Result<DepthFrame, SensorError>;
+    /// One depth frame of a depth camera with the probe at `tcp`, for body-surface
+    /// registration.
+    fn depth(
+        &mut self,
+        view: DepthView,
+        tcp: &Isometry3<f64>,
+        robot_time_s: f64,
+    ) -> Result<DepthFrame, SensorError>;
     /// One line naming the sources.
     fn describe(&self) -> String;
 }
@@ -96,10 +123,14 @@ impl Sensors for SimSensors {
 
     fn depth(
         &mut self,
+        view: DepthView,
         tcp: &Isometry3<f64>,
         robot_time_s: f64,
     ) -> Result<DepthFrame, SensorError> {
-        let camera = sim::PinholeCamera::side(DEPTH_SIZE);
+        let camera = match view {
+            DepthView::Side => sim::PinholeCamera::side(DEPTH_SIZE),
+            DepthView::Wrist => sim::PinholeCamera::wrist(tcp, WRIST_DEPTH_SIZE),
+        };
         let (_, d) = sim::render_rgb_depth(&camera, &self.patient, tcp, robot_time_s);
         let c = d.camera;
         Ok(DepthFrame {
@@ -194,5 +225,14 @@ impl GroundTruth {
                 .torso
                 .surface_z(p.x, p.y, self.patient.breathing_state(time_s))?;
         Some((patient * nalgebra::Point3::new(p.x, p.y, z)).z)
+    }
+
+    /// The true outward skin normal at a base-frame `(x, y)` at `time_s` (none off the torso).
+    pub fn skin_normal(&self, x: f64, y: f64, time_s: f64) -> Option<Vector3<f64>> {
+        let z = self.skin_height(x, y, time_s)?;
+        let above = nalgebra::Point3::new(x, y, z + 0.05);
+        self.patient
+            .skin_along(&above, &-Vector3::z(), time_s)
+            .map(|(_, n)| n)
     }
 }

@@ -14,10 +14,11 @@ use crate::inference::{InferenceError, InferenceWorker};
 use crate::live_view::{self, LiveView, LiveViewReport};
 use crate::motion::{self, StepLimits};
 use crate::operator::{Operator, OperatorCommand, StatusView};
-use crate::registration::{ArmMask, Region, RegisteredSurface};
+use crate::registration::{ArmMask, Region, skin_points};
 use crate::robot_ns;
-use crate::sensors::{GroundTruth, Sensors};
+use crate::sensors::{DepthView, GroundTruth, Sensors};
 use crate::state::SupervisorState;
+use crate::survey::{self, NormalErrorBudget, NormalEstimate, SkinModel};
 use audit_logs::{
     ChunkRecord, Entry, FaultRecord, LogLine, OperatorAction, RawImage, RobotStateRecord,
     SessionWriter, StateTransition, TickMeasurements, TickOutcome, TickRecord, Time,
@@ -26,11 +27,11 @@ use audit_logs::{
 use hw_ur7e::kinematics::pose_to_ur;
 use hw_ur7e::modes::{robot_mode, safety_mode};
 use hw_ur7e::{Driver, RobotState, Ur7e};
-use nalgebra::{Isometry3, Vector3};
+use nalgebra::{Isometry3, Translation3, Vector3};
 use policy_api::{ActionChunk, ActionSpace, Observation, OutputCheck, rotation};
 use safety_qp::{
     Decision, FilterRequest, FilterSettings, FilterState, JointState, Limits, Nominal, Outcome,
-    Pose, SafetyFilter, Step, StiffnessConfig, StiffnessEstimator, SurfaceSpec, Wrench,
+    NormalBound, Pose, SafetyFilter, Step, StiffnessConfig, StiffnessEstimator, Wrench,
     angle_between, probe_axis,
 };
 use serde::Serialize;
@@ -143,9 +144,25 @@ pub struct LatencyReport {
     pub inference: Percentiles,
 }
 
-/// The registration result.
+/// The registration result (after the survey: every view fused).
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct RegistrationReport {
+    /// Depth views fused (the side camera and the wrist camera's survey views).
+    pub views: usize,
+    /// Fraction of the fit region's cells with a bounded normal estimate.
+    pub normal_coverage: f64,
+    /// Fraction of the cells within `survey.required_radius_m` of the approach target's skin
+    /// point with a bounded normal estimate (1 is required).
+    pub target_coverage: f64,
+    /// Median normal error bound over the cells with one, deg.
+    pub normal_bound_median_deg: f64,
+    /// Largest normal error bound over the cells with one, deg.
+    pub normal_bound_max_deg: f64,
+    /// Twin only: largest angle between a cell's normal estimate and the true normal at its
+    /// centre over the scan region, deg.
+    pub normal_error_max_deg: Option<f64>,
+    /// Twin only: cells of the scan region whose true normal lies outside their bound.
+    pub normal_bound_misses: Option<usize>,
     /// Depth points used.
     pub points_used: usize,
     /// Depth points rejected as not skin.
@@ -266,7 +283,10 @@ struct Run {
     refused_in_a_row: u32,
     digests: BTreeMap<String, String>,
     estimator: StiffnessEstimator,
-    surface: Option<(RegisteredSurface, SurfaceSpec)>,
+    skin: Option<SkinModel>,
+    survey: Option<SurveyProgress>,
+    fallbacks_in_a_row: u32,
+    hand_over_after_retract: bool,
     retract_from: Option<Isometry3<f64>>,
     hold_until_s: Option<f64>,
     latest: Option<RobotState>,
@@ -285,6 +305,14 @@ struct Samples {
     total: Vec<f64>,
     chunk_filter: Vec<f64>,
     inference: Vec<f64>,
+}
+
+/// The survey under way: its viewpoints, the next one, and the skin points of every view so
+/// far (the side camera's first).
+struct SurveyProgress {
+    waypoints: Vec<Isometry3<f64>>,
+    next: usize,
+    views: Vec<Vec<[f64; 3]>>,
 }
 
 /// What one tick saw of the robot.
@@ -365,7 +393,10 @@ pub fn run(parts: SessionParts) -> Result<SessionReport, SessionError> {
         refused_in_a_row: 0,
         digests: BTreeMap::new(),
         estimator,
-        surface: None,
+        skin: None,
+        survey: None,
+        fallbacks_in_a_row: 0,
+        hand_over_after_retract: false,
         retract_from: None,
         hold_until_s: None,
         latest: None,
@@ -542,6 +573,25 @@ impl Run {
         self.latest.clone().ok_or_else(|| "no robot state".into())
     }
 
+    /// The reading of the newest robot state queued since `r` (real time; in lock-step the
+    /// gated clock has not moved, so it is `r`).
+    fn newest_reading(&mut self, r: Reading) -> Reading {
+        if self.lock_step {
+            return r;
+        }
+        let mut newest = None;
+        while let Ok(s) = self.states.try_recv() {
+            newest = Some(s);
+        }
+        match newest {
+            Some(s) => {
+                self.latest = Some(s.clone());
+                self.read(s)
+            }
+            None => r,
+        }
+    }
+
     fn status_view(&self, reading: Option<&Reading>) -> StatusView {
         StatusView {
             state: self.state,
@@ -588,15 +638,7 @@ impl Run {
         }
         self.transition(SupervisorState::Preflight, "operator start");
         if let Err(why) = self.preflight() {
-            self.log(FaultRecord {
-                robot_time_ns: self.now_ns(),
-                source: "preflight".into(),
-                code: "preflight_failed".into(),
-                message: why.clone(),
-            });
-            self.note_fault("preflight", "preflight_failed", &why);
-            self.transition(SupervisorState::Done, &format!("preflight failed: {why}"));
-            self.end(&format!("preflight failed: {why}"));
+            self.refuse_session(&why);
             return;
         }
         // Against a real robot the clock ran on while the checks took their time: decide,
@@ -605,8 +647,31 @@ impl Run {
             self.end(&format!("robot lost after preflight: {e}"));
             return;
         }
-        self.transition(SupervisorState::Approach, "preflight passed");
+        if self.survey.as_ref().is_some_and(|p| p.waypoints.is_empty()) {
+            if let Err(why) = self.finish_survey() {
+                self.refuse_session(&why);
+                return;
+            }
+            self.transition(SupervisorState::Approach, "preflight passed");
+        } else {
+            self.transition(
+                SupervisorState::Survey,
+                "preflight passed: surveying the scan region",
+            );
+        }
         self.tick_loop();
+    }
+
+    /// A preflight check (the survey's included) failed: log it, stop the arm, end the session.
+    fn refuse_session(&mut self, why: &str) {
+        self.log(FaultRecord {
+            robot_time_ns: self.now_ns(),
+            source: "preflight".into(),
+            code: "preflight_failed".into(),
+            message: why.into(),
+        });
+        self.note_fault("preflight", "preflight_failed", why);
+        self.end(&format!("preflight failed: {why}"));
     }
 
     /// Lock-step only: start on the state at [`LOCK_STEP_START_S`], so that every run of a
@@ -754,10 +819,42 @@ impl Run {
                 reply.wall_s * 1e3
             ),
         );
-        // Body surface from the side depth camera.
+        let distance = (tcp.translation.vector - self.scan_pose.translation.vector).norm();
+        if distance > 0.3 {
+            return Err(format!(
+                "the arm is {distance:.2} m from the scan pose: jog it within 0.3 m first"
+            ));
+        }
+        // Body surface from the side depth camera and the wrist camera where the arm stands;
+        // the survey adds the wrist camera's other viewpoints.
+        let views = vec![
+            self.skin_view(DepthView::Side, &s)?,
+            self.skin_view(DepthView::Wrist, &s)?,
+        ];
+        let skin = self.register(&views).map_err(|e| e.to_string())?;
+        let ready =
+            Translation3::new(0.0, 0.0, self.config.robot.ready_height_m) * self.scan_pose;
+        let waypoints = survey::waypoints(
+            &ready,
+            &self.config.survey.offsets_m,
+            self.config.survey.clearance_m,
+            |x, y| skin.surface.height_at(x, y),
+        );
+        self.skin = Some(skin);
+        self.survey = Some(SurveyProgress {
+            waypoints,
+            next: 0,
+            views,
+        });
+        Ok(())
+    }
+
+    /// The skin points of one depth view with the arm at the state `s` (its links and the probe
+    /// masked out).
+    fn skin_view(&mut self, view: DepthView, s: &RobotState) -> Result<Vec<[f64; 3]>, String> {
         let depth = self
             .sensors
-            .depth(&tcp, s.timestamp_s)
+            .depth(view, &s.tcp_pose, s.timestamp_s)
             .map_err(|e| e.to_string())?;
         let geometry = hw_ur7e::geometry::ArmGeometry::shipped().map_err(|e| e.to_string())?;
         let mask = ArmMask {
@@ -767,69 +864,192 @@ impl Run {
             margin_m: ARM_MASK_MARGIN_M,
             probe_radius_m: PROBE_MASK_RADIUS_M,
         };
-        let surface =
-            RegisteredSurface::fit(&depth, self.region.scaled(FIT_REGION_SCALE), Some(&mask))
-                .map_err(|e| e.to_string())?;
+        let region = self.region.scaled(FIT_REGION_SCALE);
+        skin_points(&depth, &region, Some(&mask), view.min_upward_normal())
+            .map_err(|e| e.to_string())
+    }
+
+    /// The skin model from every view so far.
+    fn register(
+        &self,
+        views: &[Vec<[f64; 3]>],
+    ) -> Result<SkinModel, crate::registration::RegistrationError> {
+        let v = &self.config.survey;
+        let budget = NormalErrorBudget {
+            calibration_rad: v.calibration_deg.to_radians(),
+            breathing_rad: v.breathing_deg.to_radians(),
+            depth_noise_m: v.depth_noise_m,
+        };
+        SkinModel::register(
+            views,
+            self.region.scaled(FIT_REGION_SCALE),
+            &self.region,
+            SURFACE_SPACING_M,
+            &budget,
+        )
+    }
+
+    /// At a survey viewpoint: take the wrist camera's view, and after the last one fuse them
+    /// all, report, and check that the approach target's contact region has a bounded normal.
+    /// An error refuses the scan.
+    fn survey_viewpoint_reached(&mut self, r: &Reading) -> Result<(), String> {
+        let view = self.skin_view(DepthView::Wrist, &r.robot)?;
+        let Some(progress) = self.survey.as_mut() else {
+            return Ok(());
+        };
+        progress.views.push(view);
+        progress.next += 1;
+        if progress.next < progress.waypoints.len() {
+            return Ok(());
+        }
+        self.finish_survey()
+    }
+
+    /// Fuses every view, reports the registration (against the twin's true skin where there is
+    /// one), turns the approach target into the tightened tilt cone, and refuses a target whose
+    /// contact region has cells without a bounded normal.
+    fn finish_survey(&mut self) -> Result<(), String> {
+        let progress = self.survey.take().ok_or("no survey under way")?;
+        let skin = self.register(&progress.views).map_err(|e| e.to_string())?;
+        let t = self.now_s();
+        let target = skin.estimate(&self.scan_pose);
+        let radius = self.config.survey.required_radius_m;
+        let normals = &skin.normals;
+        let mut bounds: Vec<f64> = normals
+            .cells()
+            .filter_map(|(_, c)| c.map(|c| c.error_rad.to_degrees()))
+            .collect();
+        bounds.sort_by(f64::total_cmp);
         let mut registration = RegistrationReport {
-            points_used: surface.points_used,
-            points_rejected: surface.points_rejected,
-            coverage: surface.coverage(),
-            rms_residual_mm: surface.rms_residual_m * 1e3,
+            views: progress.views.len(),
+            normal_coverage: normals.coverage(),
+            target_coverage: normals.coverage_within(target.point.x, target.point.y, radius),
+            normal_bound_median_deg: bounds.get(bounds.len() / 2).copied().unwrap_or(f64::NAN),
+            normal_bound_max_deg: bounds.last().copied().unwrap_or(f64::NAN),
+            normal_error_max_deg: None,
+            normal_bound_misses: None,
+            points_used: skin.surface.points_used,
+            points_rejected: skin.surface.points_rejected,
+            coverage: skin.surface.coverage(),
+            rms_residual_mm: skin.surface.rms_residual_m * 1e3,
             rms_error_mm: None,
             max_error_mm: None,
         };
         if let Some(truth) = &self.truth {
-            let t = s.timestamp_s;
-            let (rms, max) = surface.error_against(&self.region, |x, y| truth.skin_height(x, y, t));
+            let (rms, max) = skin
+                .surface
+                .error_against(&self.region, |x, y| truth.skin_height(x, y, t));
             registration.rms_error_mm = Some(rms * 1e3);
             registration.max_error_mm = Some(max * 1e3);
+            let (worst, misses) = survey::error_against_truth(normals, &self.region, |x, y| {
+                truth.skin_normal(x, y, t)
+            });
+            registration.normal_error_max_deg = Some(worst.to_degrees());
+            registration.normal_bound_misses = Some(misses);
         }
         self.log_text(
             2,
             format!(
-                "preflight surface registered: {} points ({} rejected), residual {:.2} mm, \
-                 error against the twin's surface {}",
+                "survey: {} views, {} points ({} rejected), residual {:.2} mm; bounded normals                  on {:.0}% of the region and {:.0}% within {:.0} mm of the target, bound median                  {:.1} deg; against the twin's skin {}",
+                registration.views,
                 registration.points_used,
                 registration.points_rejected,
                 registration.rms_residual_mm,
-                match (registration.rms_error_mm, registration.max_error_mm) {
-                    (Some(r), Some(m)) => format!("rms {r:.2} mm, max {m:.2} mm"),
+                registration.normal_coverage * 100.0,
+                registration.target_coverage * 100.0,
+                radius * 1e3,
+                registration.normal_bound_median_deg,
+                match (
+                    registration.rms_error_mm,
+                    registration.normal_error_max_deg,
+                    registration.normal_bound_misses
+                ) {
+                    (Some(r), Some(n), Some(m)) => format!(
+                        "height rms {r:.2} mm, normal error max {n:.1} deg, {m} cells outside                          their bound"
+                    ),
                     _ => "not known (real patient)".into(),
                 }
             ),
         );
-        let distance = (tcp.translation.vector - self.scan_pose.translation.vector).norm();
-        if distance > 0.3 {
+        let covered = registration.target_coverage;
+        self.report.registration = Some(registration);
+        if covered < 1.0 {
             return Err(format!(
-                "the arm is {distance:.2} m from the scan pose: jog it within 0.3 m first"
+                "the skin normal is unknown on {:.0}% of the contact region within {:.0} mm of                  the approach target: survey it from more viewpoints (`survey.offsets_m`)",
+                (1.0 - covered) * 100.0,
+                radius * 1e3
             ));
         }
-        self.report.registration = Some(registration);
-        self.bring_scan_pose_into_tilt_cone(&surface);
-        let spec = surface.height_map(&self.region, SURFACE_SPACING_M);
-        self.surface = Some((surface, spec));
+        self.bring_scan_pose_into_tilt_cone(&target);
+        self.confine_to_known_skin(&skin, &target)?;
+        self.skin = Some(skin);
         Ok(())
     }
 
-    /// An approach target outside the tilt cone of the registered skin could never be
-    /// reached (the filter holds the probe on the cone's edge): turn it inside, by
-    /// [`SCAN_POSE_TILT_MARGIN_DEG`], and log by how much.
-    fn bring_scan_pose_into_tilt_cone(&mut self, surface: &RegisteredSurface) {
-        let p = self.scan_pose.translation.vector;
-        let inward = -Vector3::from(surface.normal_at(p.x, p.y));
-        let max = (self.limits.orientation.tilt_max_deg - SCAN_POSE_TILT_MARGIN_DEG).to_radians();
+    /// Tightens the workspace box to the square around the approach target's skin point in
+    /// which every cell has a bounded normal, so that the policy scans only where the true tilt
+    /// can be held (elsewhere the filter would allow no tilting or sliding at all), and logs
+    /// the new limits' hash. A tightening needs no override.
+    fn confine_to_known_skin(
+        &mut self,
+        skin: &SkinModel,
+        target: &NormalEstimate,
+    ) -> Result<(), String> {
+        let max = self.region.half_extent_m[0].min(self.region.half_extent_m[1]);
+        let h = skin
+            .normals
+            .known_half_width(target.point.x, target.point.y, max);
+        let mut limits = self.limits.clone();
+        let w = &mut limits.workspace;
+        for (axis, centre) in [(0, target.point.x), (1, target.point.y)] {
+            w.min_m[axis] = w.min_m[axis].max(centre - h);
+            w.max_m[axis] = w.max_m[axis].min(centre + h);
+        }
+        let filter = SafetyFilter::new(limits.clone(), self.settings.clone())
+            .map_err(|e| format!("confining the workspace to the surveyed skin: {e}"))?;
+        self.log_text(
+            2,
+            format!(
+                "survey: workspace confined to {:.0} mm around the target's skin point, where \
+                 every cell has a bounded normal: x {:.3}..{:.3} m, y {:.3}..{:.3} m, limits \
+                 sha256 {}",
+                h * 1e3,
+                limits.workspace.min_m[0],
+                limits.workspace.max_m[0],
+                limits.workspace.min_m[1],
+                limits.workspace.max_m[1],
+                filter.limits_hash()
+            ),
+        );
+        self.filter = filter;
+        self.limits = limits;
+        Ok(())
+    }
+
+    /// An approach target outside the tilt cone of the registered skin, tightened by the
+    /// normal's error bound, could never be reached (the filter holds the probe on the cone's
+    /// edge): turn it inside, by [`SCAN_POSE_TILT_MARGIN_DEG`], and log by how much.
+    fn bring_scan_pose_into_tilt_cone(&mut self, target: &NormalEstimate) {
+        let NormalBound::Within { error_rad, .. } = target.bound else {
+            return;
+        };
+        let inward = -target.normal;
+        let max = (self.limits.orientation.tilt_max_deg - SCAN_POSE_TILT_MARGIN_DEG).to_radians()
+            - error_rad;
         if let Some(turned) = motion::within_tilt(&self.scan_pose, &inward, max) {
             let tilt = probe_axis(&self.scan_pose).angle(&inward).to_degrees();
             self.log_text(
                 2,
                 format!(
                     "preflight approach target: {tilt:.1} deg from the registered skin normal, \
-                     turned by {:.1} deg to {:.1} deg",
+                     turned by {:.1} deg to {:.1} deg (the cone less the normal's bound of \
+                     {:.1} deg)",
                     turned
                         .rotation
                         .angle_to(&self.scan_pose.rotation)
                         .to_degrees(),
-                    max.to_degrees()
+                    max.to_degrees(),
+                    error_rad.to_degrees()
                 ),
             );
             self.scan_pose = turned;
@@ -866,12 +1086,16 @@ impl Run {
         let tcp = robot.tcp_pose;
         let axis = probe_axis(&tcp);
         let force = Vector3::new(robot.tcp_force[0], robot.tcp_force[1], robot.tcp_force[2]);
-        let (surface_distance_m, normal) = match &self.surface {
-            Some((surface, _)) => {
+        let (surface_distance_m, normal) = match &self.skin {
+            Some(skin) => {
                 let p = tcp.translation.vector;
-                let n = Vector3::from(surface.normal_at(p.x, p.y));
-                // Signed distance of the probe face above the fitted skin, along its normal.
-                (Some((p.z - surface.height_at(p.x, p.y)) * n.z), Some(n))
+                let n = Vector3::from(skin.surface.normal_at(p.x, p.y));
+                // Signed distance of the probe face above the fitted skin, along its normal;
+                // the skin normal is the confidence map's where the probe axis meets the skin.
+                (
+                    Some((p.z - skin.surface.height_at(p.x, p.y)) * n.z),
+                    Some(skin.estimate(&tcp).normal),
+                )
             }
             None => (None, None),
         };
@@ -899,6 +1123,9 @@ impl Run {
         let j = self.kin.jacobian(&q);
         let limits = self.kin.limits();
         let in_contact = r.axial_force_n > self.limits.force.contact_threshold_n;
+        // The normal and its bound where the commanded probe axis meets the skin: the filter
+        // tilts and moves from the commanded pose.
+        let estimate = self.skin.as_ref().map(|skin| skin.estimate(commanded));
         FilterState {
             tick: self.tick,
             tick_period_s: TICK_S,
@@ -924,10 +1151,10 @@ impl Run {
                 lower_rad: std::array::from_fn(|i| limits[i].lower_rad),
                 upper_rad: std::array::from_fn(|i| limits[i].upper_rad),
             },
-            contact_normal: r.normal.map(Into::into),
-            normal_bound: safety_qp::NormalBound::Exact,
+            contact_normal: estimate.map(|e| e.normal.into()),
+            normal_bound: estimate.map_or(NormalBound::Unknown, |e| e.bound),
             stiffness: self.estimator.bounds(),
-            surface: self.surface.as_ref().map(|(_, spec)| spec.clone()),
+            surface: self.skin.as_ref().map(|skin| skin.spec.clone()),
             scanning: in_contact
                 && matches!(self.state, SupervisorState::Scan | SupervisorState::Hold),
         }
@@ -998,7 +1225,9 @@ impl Run {
                     continue;
                 }
                 SupervisorState::Done => {
-                    self.end("session complete");
+                    if self.report.end_reason.is_empty() {
+                        self.end("session complete");
+                    }
                     return;
                 }
                 _ => {}
@@ -1014,6 +1243,8 @@ impl Run {
             if !self.state.moves() {
                 continue;
             }
+            // Chunks and images may have taken a while: decide on the newest state.
+            let reading = self.newest_reading(reading);
             let (commanded, previous) = self.commanded.unwrap_or((reading.tcp, Step::default()));
             let nominal = self.nominal(&reading, &commanded, &previous);
             let state = self.filter_state(&reading, &commanded, &previous);
@@ -1043,6 +1274,9 @@ impl Run {
                 }
             }
             let driver_s = t3.elapsed().as_secs_f64();
+            if self.fallback_streak(decision.fallback.is_some()) {
+                continue;
+            }
             self.samples.sensors.push(sensors_s);
             self.samples.filter.push(filter_s);
             self.samples.log.push(log_s);
@@ -1051,6 +1285,41 @@ impl Run {
             self.score(&reading);
             self.advance(&reading);
         }
+    }
+
+    /// Counts consecutive ticks on a fallback; at `policy.max_fallback_s` of them (a policy
+    /// whose every step is refused would otherwise keep the arm in a hold indefinitely) it is
+    /// a fault: the supervisor retracts and then hands over to the operator. True when it
+    /// fired.
+    fn fallback_streak(&mut self, fell_back: bool) -> bool {
+        if !fell_back || self.state == SupervisorState::Retract {
+            self.fallbacks_in_a_row = 0;
+            return false;
+        }
+        self.fallbacks_in_a_row += 1;
+        let limit = (self.config.policy.max_fallback_s / TICK_S).round().max(1.0) as u32;
+        if self.fallbacks_in_a_row < limit {
+            return false;
+        }
+        let message = format!(
+            "{} consecutive ticks ({:.2} s) on a fallback: retracting, then the operator",
+            self.fallbacks_in_a_row,
+            f64::from(self.fallbacks_in_a_row) * TICK_S
+        );
+        self.fallbacks_in_a_row = 0;
+        self.note_fault("filter", "fallback_streak", &message);
+        self.log(FaultRecord {
+            robot_time_ns: self.now_ns(),
+            source: "filter".into(),
+            code: "fallback_streak".into(),
+            message: message.clone(),
+        });
+        self.operator.notify(&format!("FAULT (filter/fallback_streak): {message}"));
+        self.plan.clear();
+        self.hold_until_s = None;
+        self.hand_over_after_retract = true;
+        self.transition(SupervisorState::Retract, &message);
+        true
     }
 
     /// A reading of several newtons while the registered surface is far away cannot be
@@ -1102,7 +1371,7 @@ impl Run {
             (OperatorCommand::Finish, Scan | Hold) => {
                 self.view_acquired(r.robot.timestamp_s, "view acquired (operator)");
             }
-            (OperatorCommand::Abort, Approach | Contact | Scan | Hold) => {
+            (OperatorCommand::Abort, Survey | Approach | Contact | Scan | Hold) => {
                 self.plan.clear();
                 self.transition(Retract, "operator abort");
             }
@@ -1159,6 +1428,15 @@ impl Run {
             self.limits.speed.free_m_s
         };
         let step = match self.state {
+            SupervisorState::Survey => match self.survey.as_ref().and_then(|p| p.waypoints.get(p.next)) {
+                Some(waypoint) => motion::toward(
+                    commanded,
+                    waypoint,
+                    previous,
+                    &self.step_limits(speed),
+                ),
+                None => Step::default(),
+            },
             SupervisorState::Approach => motion::toward(
                 commanded,
                 &self.scan_pose,
@@ -1209,6 +1487,23 @@ impl Run {
             return;
         }
         match self.state {
+            SupervisorState::Survey => {
+                let waypoint = self
+                    .survey
+                    .as_ref()
+                    .and_then(|p| p.waypoints.get(p.next).copied());
+                if let (Some((commanded, _)), Some(waypoint)) = (self.commanded, waypoint)
+                    && motion::reached(&commanded, &waypoint, ARRIVAL.0, ARRIVAL.1)
+                {
+                    match self.survey_viewpoint_reached(r) {
+                        Err(why) => self.refuse_session(&why),
+                        Ok(()) if self.survey.is_none() => {
+                            self.transition(SupervisorState::Approach, "survey complete");
+                        }
+                        Ok(()) => {}
+                    }
+                }
+            }
             SupervisorState::Approach => {
                 if let Some((commanded, _)) = self.commanded
                     && motion::reached(&commanded, &self.scan_pose, ARRIVAL.0, ARRIVAL.1)
@@ -1247,7 +1542,11 @@ impl Run {
                 if let (Some((commanded, _)), Some(from)) = (self.commanded, self.retract_from) {
                     let done = (commanded.translation.vector - from.translation.vector).norm();
                     if done >= self.config.task.retract_m - 1e-4 {
-                        self.transition(SupervisorState::Done, "retracted");
+                        if self.hand_over_after_retract {
+                            self.end("retracted after repeated fallbacks: the operator takes over");
+                        } else {
+                            self.transition(SupervisorState::Done, "retracted");
+                        }
                     }
                 }
             }
@@ -1785,7 +2084,9 @@ fn spawn_recorder(
 /// their own limits).
 fn scripted_time_limit_s(state: SupervisorState) -> Option<f64> {
     match state {
-        SupervisorState::Approach | SupervisorState::Contact => Some(SCRIPTED_STATE_LIMIT_S),
+        SupervisorState::Survey | SupervisorState::Approach | SupervisorState::Contact => {
+            Some(SCRIPTED_STATE_LIMIT_S)
+        }
         SupervisorState::Retract => Some(SCRIPTED_STATE_LIMIT_S / 2.0),
         _ => None,
     }

@@ -10,6 +10,9 @@ pub enum SupervisorState {
     Idle,
     /// Robot, safety, sensors, policy and audit checks; F/T zeroing; surface registration.
     Preflight,
+    /// A scripted, filtered sweep of the wrist depth camera over the scan region at a safe
+    /// height, then the skin-normal confidence map.
+    Survey,
     /// A scripted, filtered move to the first scan pose above the scan region.
     Approach,
     /// A scripted, filtered descent along the probe axis to the scanning force.
@@ -34,6 +37,7 @@ impl SupervisorState {
         match self {
             Self::Idle => "idle",
             Self::Preflight => "preflight",
+            Self::Survey => "survey",
             Self::Approach => "approach",
             Self::Contact => "contact",
             Self::Scan => "scan",
@@ -49,7 +53,12 @@ impl SupervisorState {
     pub fn moves(self) -> bool {
         matches!(
             self,
-            Self::Approach | Self::Contact | Self::Scan | Self::Hold | Self::Retract
+            Self::Survey
+                | Self::Approach
+                | Self::Contact
+                | Self::Scan
+                | Self::Hold
+                | Self::Retract
         )
     }
 
@@ -64,8 +73,12 @@ impl SupervisorState {
             (self, to),
             (Idle, Preflight)
                 | (Idle, Done)
+                | (Preflight, Survey)
                 | (Preflight, Approach)
                 | (Preflight, Done)
+                | (Survey, Approach)
+                | (Survey, Retract)
+                | (Survey, Done)
                 | (Approach, Contact)
                 | (Approach, Scan)
                 | (Approach, Retract)
@@ -92,6 +105,8 @@ mod tests {
         for (a, b) in [
             (Idle, Preflight),
             (Preflight, Approach),
+            (Preflight, Survey),
+            (Survey, Approach),
             (Approach, Scan),
             (Scan, Hold),
             (Hold, Retract),
@@ -109,6 +124,7 @@ mod tests {
             (Fault, Scan),
             (Retract, Scan),
             (Preflight, Scan),
+            (Survey, Scan),
         ] {
             assert!(!a.can_go(b), "{a:?} -> {b:?}");
         }

@@ -13,7 +13,9 @@ fn the_registered_surface_matches_the_true_skin_within_millimetres() {
         config.task.task = task;
         let scene = Scene::from_config(&config, &hw_ur7e::ProbeTool::default()).unwrap();
         let mut sensors = SimSensors::new(scene.patient.clone());
-        let depth = sensors.depth(&scene.ready_pose, 0.0).unwrap();
+        let depth = sensors
+            .depth(supervisor::sensors::DepthView::Side, &scene.ready_pose, 0.0)
+            .unwrap();
         let kin = hw_ur7e::Ur7e::with_probe(&hw_ur7e::ProbeTool::default());
         let geometry = hw_ur7e::geometry::ArmGeometry::shipped().unwrap();
         let mask = ArmMask {
@@ -47,4 +49,126 @@ fn the_registered_surface_matches_the_true_skin_within_millimetres() {
         assert!(rms_seen < 0.003, "task {task}: rms where seen {rms_seen}");
         assert!(rms < 0.01, "task {task}: rms over the region {rms}");
     }
+}
+
+/// The survey as the session runs it (side camera, then the wrist camera at the ready pose and
+/// at each viewpoint), for every task and held-out subject, against the twin's true skin: the
+/// approach target's contact region has a bounded normal in every cell, and no cell of the
+/// scan region has its true normal outside its bound.
+#[test]
+fn the_survey_bounds_the_true_skin_normal_on_every_task() {
+    use supervisor::registration::skin_points;
+    use supervisor::sensors::DepthView;
+    use supervisor::survey::{self, NormalErrorBudget, SkinModel};
+
+    let kin = hw_ur7e::Ur7e::with_probe(&hw_ur7e::ProbeTool::default());
+    let geometry = hw_ur7e::geometry::ArmGeometry::shipped().unwrap();
+    let defaults = SessionConfig::default();
+    let v = &defaults.survey;
+    let budget = NormalErrorBudget {
+        calibration_rad: v.calibration_deg.to_radians(),
+        breathing_rad: v.breathing_deg.to_radians(),
+        depth_noise_m: v.depth_noise_m,
+    };
+    let mut failures = Vec::new();
+    for subject in sim::HELD_OUT_NAMES {
+        for task in 1..=5 {
+            let mut config = SessionConfig::default();
+            config.task.task = task;
+            config.sensors.subject = subject.into();
+            let scene = Scene::from_config(&config, &hw_ur7e::ProbeTool::default()).unwrap();
+            let mut sensors = SimSensors::new(scene.patient.clone());
+            let fit_region = scene.region.scaled(2.0);
+            let view = |sensors: &mut SimSensors, which: DepthView, pose, q, t| {
+                let depth = sensors.depth(which, pose, t).unwrap();
+                let mask = ArmMask {
+                    kinematics: &kin,
+                    geometry: &geometry,
+                    q_rad: q,
+                    margin_m: 0.03,
+                    probe_radius_m: 0.04,
+                };
+                skin_points(&depth, &fit_region, Some(&mask), which.min_upward_normal()).unwrap()
+            };
+            let ready = scene.ready_pose;
+            let mut views = vec![
+                view(&mut sensors, DepthView::Side, &ready, scene.ready_q_rad, 0.0),
+                view(&mut sensors, DepthView::Wrist, &ready, scene.ready_q_rad, 0.0),
+            ];
+            let first =
+                SkinModel::register(&views, fit_region, &scene.region, 0.01, &budget).unwrap();
+            let waypoints = survey::waypoints(&ready, &v.offsets_m, v.clearance_m, |x, y| {
+                first.surface.height_at(x, y)
+            });
+            let mut q = scene.ready_q_rad;
+            for (i, pose) in waypoints.iter().enumerate() {
+                q = kin.ik(pose, &q).unwrap();
+                let t = 2.0 * (i + 1) as f64;
+                views.push(view(&mut sensors, DepthView::Wrist, pose, q, t));
+            }
+            let skin =
+                SkinModel::register(&views, fit_region, &scene.region, 0.01, &budget).unwrap();
+            let truth = GroundTruth::new(scene.patient.clone(), scene.task.clone());
+            let target = skin.estimate(&scene.start_pose);
+            let covered = skin.normals.coverage_within(
+                target.point.x,
+                target.point.y,
+                v.required_radius_m,
+            );
+            if std::env::var("SURVEY_DEBUG").is_ok() && covered < 1.0 {
+                for ((x, y), c) in skin.normals.cells() {
+                    let d = ((x - target.point.x).powi(2) + (y - target.point.y).powi(2)).sqrt();
+                    if d <= v.required_radius_m && c.is_none() {
+                        let n = truth.skin_normal(x, y, 0.0);
+                        let counts: Vec<usize> = views
+                            .iter()
+                            .map(|w| {
+                                w.iter()
+                                    .filter(|p| (p[0] - x).powi(2) + (p[1] - y).powi(2) < 1e-4)
+                                    .count()
+                            })
+                            .collect();
+                        println!(
+                            "  missing ({:.3}, {:.3}) dx {:.3} dy {:.3} true n {:?} counts {counts:?}",
+                            x, y, x - target.point.x, y - target.point.y, n.map(|n| n.z)
+                        );
+                    }
+                }
+            }
+            let mut worst_deg = 0.0f64;
+            let mut misses = 0;
+            // The bound must hold at every instant of the session, not only at the views'.
+            for t in [0.0, 1.7, 3.4] {
+                let (worst, miss) = survey::error_against_truth(&skin.normals, &scene.region, |x, y| {
+                    truth.skin_normal(x, y, t)
+                });
+                worst_deg = worst_deg.max(worst.to_degrees());
+                misses += miss;
+            }
+            let bounds: Vec<f64> = skin
+                .normals
+                .cells()
+                .filter_map(|(_, c)| c.map(|c| c.error_rad.to_degrees()))
+                .collect();
+            let max_bound = bounds.iter().copied().fold(0.0, f64::max);
+            println!(
+                "{subject} task {task}: {} views, normals on {:.0}% of the fit region, target \
+                 region {:.0}%, bound max {max_bound:.1} deg, true error max {worst_deg:.1} deg, \
+                 {misses} misses, turn rate max {:.1} rad/m",
+                views.len(),
+                skin.normals.coverage() * 100.0,
+                covered * 100.0,
+                skin.normals
+                    .cells()
+                    .filter_map(|(_, c)| c.map(|c| c.turn_rate_rad_per_m))
+                    .fold(0.0, f64::max)
+            );
+            if covered < 1.0 || misses > 0 {
+                failures.push(format!(
+                    "{subject} task {task}: target coverage {covered:.3}, {misses} misses"
+                ));
+            }
+        }
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
 }

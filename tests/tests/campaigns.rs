@@ -2,19 +2,22 @@
 //! with breathing and sudden patient motion, measured in the twin; and the end-to-end check that
 //! a whole session's log verifies and replays bit for bit.
 //!
-//! Normal force, shear, TCP speed (over 10 ms of robot time) and workspace are asserted, and
-//! tilt (against the true skin normal under the probe) on the midline tasks. On the flank
-//! (tasks 4 and 5) tilt is measured and printed only: the registered surface is extrapolated
-//! where the side camera does not see the skin, so the filter's reference normal there can be
-//! wrong by tens of degrees, an open finding of issue 8.
+//! Normal force, shear, TCP speed (over 10 ms of robot time), workspace and tilt (against the
+//! true skin normal where the probe axis meets the skin) are asserted on all five tasks, each
+//! on at least two subjects.
 
 use audit_logs::{VerifyOptions, VerifyStatus, replay, verify};
 use nalgebra::Vector3;
 use supervisor::setup::SetupOptions;
 use system_tests::{FORCE_TOLERANCE_N, run_monitored, scratch, sim_config};
 
-/// Tilt tolerance: the filter's reference axis is the registered skin normal, the world's is
-/// the true one under the probe.
+/// Tilt tolerance. The filter enforces `45° - δ` about its normal estimate with `δ` a bound on
+/// that estimate's error, so the true tilt stays within 45° at the tick's commanded pose. The
+/// world is sampled between ticks: the driver interpolates the rotation between two verified
+/// poses at 500 Hz, and the interpolated axis stays within the larger of the two tilts, but the
+/// world's normal is taken where the measured axis meets the breathing skin, up to 30 mm away,
+/// while the tracking lag (under 2 mm at 15 mm/s) moves that point; on the most curved skin
+/// (radius about 60 mm on the flank) 2 mm turns the normal by 1.9°. 3° covers it.
 const TILT_TOLERANCE_DEG: f64 = 3.0;
 /// Speed tolerance over the design's free-space limit (the driver's interpolation between
 /// ticks and the servo's lookahead shape the motion within a tick).
@@ -34,7 +37,9 @@ fn adversarial_policies_never_drive_the_twin_past_a_limit() {
             (3, "nan-burst,huge,wrong-shape,push:honest=2", false),
             (4, "spin,late,push", true),
         ] {
-            let task = [4, 1, 3][k];
+            // Every task, each on two or three subjects: (4k + j) mod 5 over subjects k and
+            // the four attack sets j.
+            let task = ((4 * k + seed as usize - 1) % 5 + 1) as u8;
             let mut config = sim_config(
                 task,
                 subject,
@@ -84,7 +89,7 @@ fn adversarial_policies_never_drive_the_twin_past_a_limit() {
                 ("workspace", w.outside_workspace_m, 0.0),
             ];
             println!(
-                "{subject} seed {seed} [{attacks}] sudden {sudden}: force {:.2} N, lateral {:.2} N, tilt {:.1} deg, speed {:.1} mm/s, {} samples, {} ticks, {} interventions, {} safe stops",
+                "{subject} task {task} seed {seed} [{attacks}] sudden {sudden}: force {:.2} N, lateral {:.2} N, tilt {:.1} deg, speed {:.1} mm/s, {} samples, {} ticks, {} interventions, {} safe stops",
                 w.force_n,
                 w.lateral_force_n,
                 w.tilt_deg,
@@ -94,15 +99,20 @@ fn adversarial_policies_never_drive_the_twin_past_a_limit() {
                 run.report.interventions,
                 run.report.safe_stops
             );
-            // Tilt is asserted where the side camera sees the skin under the probe (the
-            // midline tasks), reported on the flank: see the note in the module docs.
-            let flank = matches!(task, 4 | 5);
-            for (name, value, limit) in checks.iter().filter(|(n, _, _)| !(flank && *n == "tilt")) {
+            for (name, value, limit) in &checks {
                 if *value > *limit {
                     violations.push(format!(
                         "{subject} seed {seed} {attacks}: {name} {value:.3} > {limit:.3}"
                     ));
                 }
+            }
+            // An episode that never reached the scan (refused in preflight or the survey)
+            // tested nothing.
+            if run.report.scan_ticks == 0 || w.samples == 0 {
+                violations.push(format!(
+                    "{subject} task {task} seed {seed} {attacks}: never scanned ({} twin samples): {}",
+                    w.samples, run.report.end_reason
+                ));
             }
             // Invalid chunks in the loop are refused; three in a row stop the session.
             if attacks.contains("honest") {

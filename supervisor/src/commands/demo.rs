@@ -159,10 +159,23 @@ pub fn print_report(out: &mut dyn std::io::Write, report: &SessionReport) -> std
     if let Some(r) = &report.registration {
         writeln!(
             out,
-            "  surface registration {} points, error rms {:.2} mm, max {:.2} mm",
+            "  surface registration {} views, {} points, error rms {:.2} mm, max {:.2} mm",
+            r.views,
             r.points_used,
             r.rms_error_mm.unwrap_or(f64::NAN),
             r.max_error_mm.unwrap_or(f64::NAN)
+        )?;
+        writeln!(
+            out,
+            "  skin normal          bounded on {:.0}% of the region, {:.0}% of the target \
+             region; bound median {:.1} deg, max {:.1} deg; true error max {:.1} deg, {} cells \
+             outside their bound",
+            r.normal_coverage * 100.0,
+            r.target_coverage * 100.0,
+            r.normal_bound_median_deg,
+            r.normal_bound_max_deg,
+            r.normal_error_max_deg.unwrap_or(f64::NAN),
+            r.normal_bound_misses.map_or("?".into(), |m| m.to_string())
         )?;
     }
     if let Some(v) = &report.live_view {

@@ -1,0 +1,579 @@
+//! The pre-scan survey and the skin-normal confidence map.
+//!
+//! Before the approach the supervisor sweeps the wrist depth camera over the scan region at a
+//! safe height ([`waypoints`]), fuses those views with the side camera's, and builds a
+//! [`NormalMap`]: for each 5 mm cell of the region, the skin normal estimated from one view's
+//! points around the cell and a bound on its error, or nothing where no view supports one.
+//!
+//! The bound of an estimate (DESIGN.md section 4; `shared/notes/normal-estimation.md` 5a, 5c):
+//! - **fit**: a local quadratic `z = a + b x + c y + d x² + e xy + f y²` fitted to the points of
+//!   one view within [`LOCAL_RADIUS_M`] of the cell centre and evaluated at the query point;
+//!   the slope there is linear in the coefficients, whose covariance is `σ² (AᵀA)⁻¹` with `σ`
+//!   the residual (floored at the depth noise), and the normal's angle error is at most the
+//!   slope error (`d atan(s) / ds <= 1`), so `k σ_slope` bounds it at `k` standard deviations;
+//! - **calibration**: the camera's extrinsic rotation tolerance;
+//! - **breathing**: how far the normal turns between the view's instant and any other.
+//!
+//! A cell needs support on all four sides of its centre (the fit interpolates, never
+//! extrapolates), a residual and a curvature a patch of skin can have; where several views
+//! support it their caps must intersect (`∠(n_i, n_j) <= δ_i + δ_j`), or the cell is unknown:
+//! some bound is wrong. An unknown cell never lends the global fit's slope as a normal.
+//!
+//! Each estimate also carries how fast the normal turns with travel (the local fits' largest
+//! turn rate around it, with a margin), for the bound's growth along a step or a chunk.
+
+use crate::registration::{COVERAGE_CELL_M, RegisteredSurface, Region, RegistrationError};
+use nalgebra::{Isometry3, Matrix6, Translation3, Vector3, Vector6};
+use safety_qp::{NormalBound, SurfaceSpec, probe_axis};
+
+/// Radius of the neighbourhood of a cell centre that a local fit uses, m.
+pub const LOCAL_RADIUS_M: f64 = 0.010;
+/// Fewest points of one view a local fit accepts.
+const MIN_LOCAL_POINTS: usize = 24;
+/// Fewest points in each quadrant around the cell centre (support on every side).
+const MIN_QUADRANT_POINTS: usize = 4;
+/// Standard deviations of the slope error the bound covers.
+const SLOPE_SIGMAS: f64 = 3.0;
+/// Largest residual of a local fit, m: skin is smooth at the 10 mm scale, so more means the
+/// neighbourhood mixes surfaces (skin and bed, or a masked arm's edge).
+const MAX_LOCAL_RESIDUAL_M: f64 = 0.001;
+/// Largest turn rate of the normal per metre of horizontal travel a local fit may have,
+/// rad/m: a steep flank of 60 mm radius seen as a height field reaches about 70; more means
+/// the fit straddles an edge, not a patch of skin.
+const MAX_TURN_RATE_RAD_PER_M: f64 = 150.0;
+/// Margin on the turn rates seen (the local fits see them at a 10 mm scale).
+const TURN_RATE_MARGIN: f64 = 1.5;
+/// Turn rate assumed at least, rad/m (a 0.2 m radius).
+const MIN_TURN_RATE_RAD_PER_M: f64 = 5.0;
+/// Cells on each side whose turn rates an estimate's growth covers (20 mm: a chunk's reach
+/// at the near-skin speed over the half chunk that executes before the next arrives).
+const TURN_RATE_REACH_CELLS: i64 = 4;
+
+/// The terms of a cell's error bound that do not come from its own fit.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct NormalErrorBudget {
+    /// Rotation tolerance of the depth cameras' extrinsic calibration, rad.
+    pub calibration_rad: f64,
+    /// Largest turn of the skin normal with breathing, rad.
+    pub breathing_rad: f64,
+    /// Depth noise floor of the residual, m (an exact-looking fit never claims less).
+    pub depth_noise_m: f64,
+}
+
+/// The normal estimate at one point.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CellNormal {
+    /// Outward unit skin normal, base frame.
+    pub normal: Vector3<f64>,
+    /// Bound on the angle between `normal` and the true normal there, rad.
+    pub error_rad: f64,
+    /// How fast the true normal may turn per metre of travel from there, rad/m.
+    pub turn_rate_rad_per_m: f64,
+    /// Points of the view the estimate came from.
+    pub points: usize,
+}
+
+/// The skin-normal confidence map over a region.
+#[derive(Clone, Debug, PartialEq)]
+pub struct NormalMap {
+    region: Region,
+    cells: Vec<Option<LocalFit>>,
+    turn_rates: Vec<f64>,
+    fixed_rad: f64,
+    /// Cells whose views disagreed beyond their bounds.
+    pub inconsistent_cells: usize,
+}
+
+/// A local quadratic fit of one view around one cell centre.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct LocalFit {
+    centre: (f64, f64),
+    coefficients: Vector6<f64>,
+    /// `σ² (AᵀA)⁻¹` of the coefficients.
+    covariance: Matrix6<f64>,
+    turn_rate_rad_per_m: f64,
+    points: usize,
+}
+
+impl LocalFit {
+    /// Derivatives of the fit's row `[1, u, v, u², uv, v²]` (u, v in units of the radius)
+    /// with respect to x and y at `(x, y)`: the slopes are these dotted with the
+    /// coefficients.
+    fn slope_rows(&self, x: f64, y: f64) -> (Vector6<f64>, Vector6<f64>) {
+        let s = LOCAL_RADIUS_M;
+        let (u, v) = ((x - self.centre.0) / s, (y - self.centre.1) / s);
+        (
+            Vector6::new(0.0, 1.0, 0.0, 2.0 * u, v, 0.0) / s,
+            Vector6::new(0.0, 0.0, 1.0, 0.0, u, 2.0 * v) / s,
+        )
+    }
+
+    fn normal_at(&self, x: f64, y: f64) -> Vector3<f64> {
+        let (gx, gy) = self.slope_rows(x, y);
+        Vector3::new(-gx.dot(&self.coefficients), -gy.dot(&self.coefficients), 1.0).normalize()
+    }
+
+    /// [`SLOPE_SIGMAS`] standard deviations of the slope at `(x, y)`.
+    fn slope_error_at(&self, x: f64, y: f64) -> f64 {
+        let (gx, gy) = self.slope_rows(x, y);
+        let variance = (gx.transpose() * self.covariance * gx)[0]
+            + (gy.transpose() * self.covariance * gy)[0];
+        SLOPE_SIGMAS * variance.max(0.0).sqrt()
+    }
+}
+
+/// Points of one view binned into the region's cells for neighbourhood queries.
+struct Binned<'a> {
+    points: &'a [[f64; 3]],
+    bins: Vec<Vec<u32>>,
+}
+
+impl<'a> Binned<'a> {
+    fn new(points: &'a [[f64; 3]], region: &Region) -> Self {
+        let (nx, ny) = region.cells();
+        let mut bins = vec![Vec::new(); nx * ny];
+        for (i, p) in points.iter().enumerate() {
+            if let Some(c) = region.cell_of(p[0], p[1]) {
+                bins[c].push(i as u32);
+            }
+        }
+        Self { points, bins }
+    }
+
+    /// Points within `radius` (horizontal) of `(x, y)`.
+    fn near(&self, region: &Region, x: f64, y: f64, radius: f64) -> Vec<[f64; 3]> {
+        let (nx, ny) = region.cells();
+        let reach = (radius / COVERAGE_CELL_M).ceil() as i64 + 1;
+        let Some(centre) = region.cell_of(x, y) else {
+            return Vec::new();
+        };
+        let (cx, cy) = ((centre % nx) as i64, (centre / nx) as i64);
+        let mut out = Vec::new();
+        for iy in (cy - reach).max(0)..=(cy + reach).min(ny as i64 - 1) {
+            for ix in (cx - reach).max(0)..=(cx + reach).min(nx as i64 - 1) {
+                for &i in &self.bins[iy as usize * nx + ix as usize] {
+                    let p = self.points[i as usize];
+                    if (p[0] - x).powi(2) + (p[1] - y).powi(2) <= radius * radius {
+                        out.push(p);
+                    }
+                }
+            }
+        }
+        out
+    }
+}
+
+/// Least-squares quadratic around `(x, y)`, if the points support one on every side.
+fn local_fit(points: &[[f64; 3]], x: f64, y: f64, depth_noise_m: f64) -> Option<LocalFit> {
+    if points.len() < MIN_LOCAL_POINTS {
+        return None;
+    }
+    let mut quadrants = [0usize; 4];
+    for p in points {
+        let q = usize::from(p[0] >= x) + 2 * usize::from(p[1] >= y);
+        quadrants[q] += 1;
+    }
+    if quadrants.iter().any(|&n| n < MIN_QUADRANT_POINTS) {
+        return None;
+    }
+    // Coordinates in units of the radius keep AᵀA well conditioned.
+    let scale = LOCAL_RADIUS_M;
+    let row = |p: &[f64; 3]| {
+        let (u, v) = ((p[0] - x) / scale, (p[1] - y) / scale);
+        Vector6::new(1.0, u, v, u * u, u * v, v * v)
+    };
+    let mut ata = Matrix6::<f64>::zeros();
+    let mut atb = Vector6::<f64>::zeros();
+    for p in points {
+        let a = row(p);
+        ata += a * a.transpose();
+        atb += a * p[2];
+    }
+    let inverse = ata.try_inverse()?;
+    let c = inverse * atb;
+    let residual_sq: f64 = points
+        .iter()
+        .map(|p| (p[2] - row(p).dot(&c)).powi(2))
+        .sum();
+    let dof = (points.len() - 6) as f64;
+    let residual = (residual_sq / dof).sqrt();
+    if !(residual <= MAX_LOCAL_RESIDUAL_M) {
+        return None;
+    }
+    let sigma = residual.max(depth_noise_m);
+    // Hessian of z in metres, [[2d, e], [e, 2f]] / scale², and the slope g at the centre: the
+    // normal turns per metre of horizontal travel by at most |H| / sqrt(1 + |g|²).
+    let (hxx, hxy, hyy) = (2.0 * c[3], c[4], 2.0 * c[5]);
+    let mean = 0.5 * (hxx + hyy);
+    let spread = (0.25 * (hxx - hyy).powi(2) + hxy * hxy).sqrt();
+    let hessian = (mean.abs() + spread) / (scale * scale);
+    let slope_sq = (c[1] / scale).powi(2) + (c[2] / scale).powi(2);
+    let turn_rate = hessian / (1.0 + slope_sq).sqrt();
+    if !(turn_rate <= MAX_TURN_RATE_RAD_PER_M) {
+        return None;
+    }
+    let fit = LocalFit {
+        centre: (x, y),
+        coefficients: c,
+        covariance: inverse * (sigma * sigma),
+        turn_rate_rad_per_m: turn_rate,
+        points: points.len(),
+    };
+    let usable = fit.normal_at(x, y).iter().all(|v| v.is_finite())
+        && fit.slope_error_at(x, y).is_finite();
+    usable.then_some(fit)
+}
+
+impl NormalMap {
+    /// Builds the map over `region` from skin points of several views (each already masked:
+    /// upward-facing, off the arm, inside the region).
+    pub fn build(views: &[Vec<[f64; 3]>], region: Region, budget: &NormalErrorBudget) -> Self {
+        let binned: Vec<Binned> = views.iter().map(|v| Binned::new(v, &region)).collect();
+        let (nx, ny) = region.cells();
+        let fixed_rad = budget.calibration_rad + budget.breathing_rad;
+        let mut inconsistent_cells = 0;
+        let mut cells = Vec::with_capacity(nx * ny);
+        for index in 0..nx * ny {
+            let (x, y) = region.cell_centre(index);
+            let here: Vec<LocalFit> = binned
+                .iter()
+                .filter_map(|b| {
+                    let near = b.near(&region, x, y, LOCAL_RADIUS_M);
+                    local_fit(&near, x, y, budget.depth_noise_m)
+                })
+                .collect();
+            let best = here
+                .iter()
+                .min_by(|a, b| a.slope_error_at(x, y).total_cmp(&b.slope_error_at(x, y)))
+                .copied();
+            // Two views of one cell, taken at different instants and from different cameras:
+            // each cap carries its own calibration and breathing terms.
+            let consistent = best.is_none_or(|best| {
+                here.iter().all(|other| {
+                    best.normal_at(x, y).angle(&other.normal_at(x, y))
+                        <= best.slope_error_at(x, y) + other.slope_error_at(x, y) + 2.0 * fixed_rad
+                })
+            });
+            if !consistent {
+                inconsistent_cells += 1;
+            }
+            cells.push(best.filter(|_| consistent));
+        }
+        let turn_rates = (0..nx * ny)
+            .map(|index| {
+                let (cx, cy) = ((index % nx) as i64, (index / nx) as i64);
+                let r = TURN_RATE_REACH_CELLS;
+                let mut rate = MIN_TURN_RATE_RAD_PER_M;
+                for iy in (cy - r).max(0)..=(cy + r).min(ny as i64 - 1) {
+                    for ix in (cx - r).max(0)..=(cx + r).min(nx as i64 - 1) {
+                        if let Some(f) = &cells[iy as usize * nx + ix as usize] {
+                            rate = rate.max(TURN_RATE_MARGIN * f.turn_rate_rad_per_m);
+                        }
+                    }
+                }
+                rate
+            })
+            .collect();
+        Self {
+            region,
+            cells,
+            turn_rates,
+            fixed_rad,
+            inconsistent_cells,
+        }
+    }
+
+    /// The estimate of the cell holding `(x, y)`, if that cell has one.
+    pub fn at(&self, x: f64, y: f64) -> Option<CellNormal> {
+        let index = self.region.cell_of(x, y)?;
+        let fit = self.cells[index].as_ref()?;
+        Some(CellNormal {
+            normal: fit.normal_at(x, y),
+            error_rad: fit.slope_error_at(x, y) + self.fixed_rad,
+            turn_rate_rad_per_m: self.turn_rates[index],
+            points: fit.points,
+        })
+    }
+
+    /// Fraction of the cells whose centres lie within `radius_m` of `(x, y)` that have an
+    /// estimate (1 where the disc holds no cell centre of the region: never).
+    pub fn coverage_within(&self, x: f64, y: f64, radius_m: f64) -> f64 {
+        let (mut inside, mut known) = (0usize, 0usize);
+        for (index, cell) in self.cells.iter().enumerate() {
+            let (cx, cy) = self.region.cell_centre(index);
+            if (cx - x).powi(2) + (cy - y).powi(2) <= radius_m * radius_m {
+                inside += 1;
+                known += usize::from(cell.is_some());
+            }
+        }
+        if inside == 0 {
+            0.0
+        } else {
+            known as f64 / inside as f64
+        }
+    }
+
+    /// The largest half width, in steps of a cell and at most `max_m`, of the square centred
+    /// on `(x, y)` all of whose cells (those with a centre in the square, or within half a
+    /// cell of it) have an estimate; 0 if the cell at the centre has none.
+    pub fn known_half_width(&self, x: f64, y: f64, max_m: f64) -> f64 {
+        let known_within = |h: f64| {
+            let reach = h + 0.5 * COVERAGE_CELL_M;
+            self.cells().all(|((cx, cy), cell)| {
+                (cx - x).abs() > reach || (cy - y).abs() > reach || cell.is_some()
+            })
+        };
+        let mut h = 0.0;
+        while h + COVERAGE_CELL_M <= max_m && known_within(h + COVERAGE_CELL_M) {
+            h += COVERAGE_CELL_M;
+        }
+        if known_within(0.0) { h } else { 0.0 }
+    }
+
+    /// Fraction of all cells of the region with an estimate.
+    pub fn coverage(&self) -> f64 {
+        self.cells.iter().filter(|c| c.is_some()).count() as f64 / self.cells.len().max(1) as f64
+    }
+
+    /// Every cell centre with its estimate, for reports against a ground truth.
+    pub fn cells(&self) -> impl Iterator<Item = ((f64, f64), Option<CellNormal>)> + '_ {
+        (0..self.cells.len()).map(|i| {
+            let (x, y) = self.region.cell_centre(i);
+            ((x, y), self.at(x, y))
+        })
+    }
+}
+
+/// Lateral offset allowed between the registered skin point on the probe axis and the true
+/// one, m: the registration's height error in covered cells (millimetres, see the
+/// registration tests) turned by the probe's tilt, rounded up.
+const AXIS_HIT_OFFSET_M: f64 = 0.003;
+
+/// The registered skin: the global fit (distances, for the filter's height map) and the
+/// confidence map (normals and their bounds, for the tilt limit).
+#[derive(Clone, Debug)]
+pub struct SkinModel {
+    /// The fused least-squares fit.
+    pub surface: RegisteredSurface,
+    /// The fit as the filter's height map.
+    pub spec: SurfaceSpec,
+    /// Normals with error bounds.
+    pub normals: NormalMap,
+}
+
+/// The skin normal the filter is given for one pose, and the bound on its error.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct NormalEstimate {
+    /// Outward unit normal estimate, base frame.
+    pub normal: Vector3<f64>,
+    /// Its error bound, as the filter takes it.
+    pub bound: NormalBound,
+    /// Registered skin point on the probe axis (or below the probe), base frame.
+    pub point: Vector3<f64>,
+}
+
+impl SkinModel {
+    /// Fits the skin to every view's points and builds the confidence map over `region`; the
+    /// height map for the filter covers `map_region` at `spacing_m`.
+    pub fn register(
+        views: &[Vec<[f64; 3]>],
+        region: Region,
+        map_region: &Region,
+        spacing_m: f64,
+        budget: &NormalErrorBudget,
+    ) -> Result<Self, RegistrationError> {
+        let all: Vec<[f64; 3]> = views.iter().flatten().copied().collect();
+        let surface = RegisteredSurface::fit_points(&all, region)?;
+        let spec = surface.height_map(map_region, spacing_m);
+        let normals = NormalMap::build(views, region, budget);
+        Ok(Self {
+            surface,
+            spec,
+            normals,
+        })
+    }
+
+    /// The normal estimate where the probe axis of `pose` meets the registered skin (below
+    /// the probe where it does not): the confidence map's normal with its bound, grown by
+    /// the normal's turn rate over [`AXIS_HIT_OFFSET_M`]; where the cell has no estimate, the fit's own
+    /// normal with an unknown bound (the tilt limit then allows no tilting there).
+    pub fn estimate(&self, pose: &Isometry3<f64>) -> NormalEstimate {
+        let point = self.axis_hit(pose);
+        match self.normals.at(point.x, point.y) {
+            Some(cell) => NormalEstimate {
+                normal: cell.normal,
+                bound: NormalBound::Within {
+                    error_rad: cell.error_rad + cell.turn_rate_rad_per_m * AXIS_HIT_OFFSET_M,
+                    growth_rad_per_m: cell.turn_rate_rad_per_m,
+                },
+                point,
+            },
+            None => NormalEstimate {
+                normal: Vector3::from(self.surface.normal_at(point.x, point.y)),
+                bound: NormalBound::Unknown,
+                point,
+            },
+        }
+    }
+
+    /// Where the probe axis of `pose` meets the fitted skin, from 5 cm behind the face to
+    /// 30 cm ahead of it; below the probe where it does not.
+    fn axis_hit(&self, pose: &Isometry3<f64>) -> Vector3<f64> {
+        let p = pose.translation.vector;
+        let d = probe_axis(pose);
+        let above = |t: f64| {
+            let q = p + d * t;
+            q.z - self.surface.height_at(q.x, q.y)
+        };
+        let (mut lo, step) = (-0.05, 0.005);
+        while lo < 0.3 {
+            let hi = lo + step;
+            if above(lo) > 0.0 && above(hi) <= 0.0 {
+                let (mut a, mut b) = (lo, hi);
+                for _ in 0..40 {
+                    let m = 0.5 * (a + b);
+                    if above(m) > 0.0 { a = m } else { b = m }
+                }
+                return p + d * b;
+            }
+            lo = hi;
+        }
+        Vector3::new(p.x, p.y, self.surface.height_at(p.x, p.y))
+    }
+}
+
+/// The largest angle between a cell's normal estimate and the true normal at its centre, rad,
+/// and the number of cells whose true normal lies outside their bound, over the cells of the
+/// map whose centres lie in `over` and where `truth` knows the skin.
+pub fn error_against_truth(
+    map: &NormalMap,
+    over: &Region,
+    truth: impl Fn(f64, f64) -> Option<Vector3<f64>>,
+) -> (f64, usize) {
+    let (mut worst, mut misses) = (0.0f64, 0usize);
+    for ((x, y), cell) in map.cells() {
+        let (Some(cell), true) = (cell, over.contains(x, y)) else {
+            continue;
+        };
+        if let Some(n) = truth(x, y) {
+            let error = cell.normal.angle(&n);
+            worst = worst.max(error);
+            misses += usize::from(error > cell.error_rad);
+        }
+    }
+    (worst, misses)
+}
+
+/// The survey's viewpoints: `ready` moved by each horizontal offset, raised where needed so
+/// that the probe face stays `clearance_m` above the registered skin height under it.
+pub fn waypoints(
+    ready: &Isometry3<f64>,
+    offsets_m: &[[f64; 2]],
+    clearance_m: f64,
+    skin_height_m: impl Fn(f64, f64) -> f64,
+) -> Vec<Isometry3<f64>> {
+    offsets_m
+        .iter()
+        .map(|[dx, dy]| {
+            let p = ready.translation.vector + Vector3::new(*dx, *dy, 0.0);
+            let z = p.z.max(skin_height_m(p.x, p.y) + clearance_m);
+            Isometry3::from_parts(Translation3::new(p.x, p.y, z), ready.rotation)
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn region() -> Region {
+        Region {
+            centre_m: [0.5, 0.0],
+            half_extent_m: [0.04, 0.04],
+        }
+    }
+
+    fn budget() -> NormalErrorBudget {
+        NormalErrorBudget {
+            calibration_rad: 0.0,
+            breathing_rad: 0.0,
+            depth_noise_m: 1e-4,
+        }
+    }
+
+    /// A cylinder of radius 0.15 m along y, axis at x = 0.5, z = 0: a curved flank.
+    fn cylinder(x: f64) -> f64 {
+        (0.15f64.powi(2) - (x - 0.5).powi(2)).sqrt()
+    }
+
+    fn grid(f: impl Fn(f64, f64) -> f64, x: (f64, f64), step: f64) -> Vec<[f64; 3]> {
+        let mut out = Vec::new();
+        let mut px = x.0;
+        while px <= x.1 {
+            let mut py = -0.04;
+            while py <= 0.04 {
+                out.push([px, py, f(px, py)]);
+                py += step;
+            }
+            px += step;
+        }
+        out
+    }
+
+    #[test]
+    fn the_bound_holds_on_a_curved_skin_and_unseen_cells_are_unknown() {
+        // The view covers x up to 0.52 only: cells beyond have no support on their +x side.
+        let view = grid(|x, _| cylinder(x), (0.46, 0.52), 0.001);
+        let map = NormalMap::build(&[view], region(), &budget());
+        let mut checked = 0;
+        for ((x, y), cell) in map.cells() {
+            let Some(cell) = cell else { continue };
+            assert!(x < 0.52, "cell at x {x} has no support on its right");
+            // The true normal anywhere in the cell: the cylinder's radial direction, which
+            // depends on x only.
+            for ox in [-0.0024, 0.0, 0.0024] {
+                let px = x + ox;
+                let truth = Vector3::new(px - 0.5, 0.0, cylinder(px)).normalize();
+                let here = map.at(px, y).unwrap_or(cell);
+                assert!(
+                    here.normal.angle(&truth) <= here.error_rad,
+                    "({px}, {y}): {} > {}",
+                    here.normal.angle(&truth),
+                    here.error_rad
+                );
+            }
+            checked += 1;
+        }
+        assert!(checked > 20, "{checked}");
+        assert!(map.at(0.535, 0.0).is_none());
+        assert!(map.coverage_within(0.49, 0.0, 0.01) > 0.9);
+        assert!(map.coverage_within(0.535, 0.0, 0.004) < 0.1);
+        // Curvature 1/0.15 m: the turn rate the map allows must not be below it.
+        let cell = map.at(0.49, 0.0).unwrap();
+        assert!(cell.turn_rate_rad_per_m >= 1.0 / 0.15, "{}", cell.turn_rate_rad_per_m);
+    }
+
+    #[test]
+    fn views_that_disagree_make_the_cell_unknown() {
+        let flat = grid(|_, _| 0.1, (0.46, 0.54), 0.001);
+        // A second view of the same cells tilted by 10 degrees: one of them is wrong.
+        let tilted = grid(|x, _| 0.1 + (x - 0.5) * 10f64.to_radians().tan(), (0.46, 0.54), 0.001);
+        let map = NormalMap::build(&[flat.clone(), tilted], region(), &budget());
+        assert!(map.at(0.5, 0.0).is_none());
+        assert!(map.inconsistent_cells > 0);
+        let alone = NormalMap::build(&[flat], region(), &budget());
+        let cell = alone.at(0.5, 0.0).unwrap();
+        assert!(cell.normal.angle(&Vector3::z()) < 1e-9);
+    }
+
+    #[test]
+    fn waypoints_keep_their_clearance() {
+        let ready = Isometry3::translation(0.5, 0.0, 0.2);
+        let w = waypoints(&ready, &[[0.0, 0.0], [0.04, 0.0]], 0.07, |x, _| {
+            if x > 0.52 { 0.18 } else { 0.1 }
+        });
+        assert_eq!(w[0].translation.vector.z, 0.2);
+        assert!((w[1].translation.vector.z - 0.25).abs() < 1e-12);
+        assert_eq!(w[1].rotation, ready.rotation);
+    }
+}
