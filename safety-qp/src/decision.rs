@@ -31,8 +31,17 @@ pub enum ConstraintKind {
     ScanForce,
     /// Predicted lateral (shear) force cone, both stiffness bounds (N).
     LateralForce,
-    /// Probe axis within the tilt cone about the reference axis.
+    /// Probe axis within the tilt cone about the reference axis, `θ_max - δ` near the skin
+    /// for a normal bound `δ`.
     Tilt,
+    /// Near the skin with no normal bound: sideways motion only braking, approach along the
+    /// probe axis at most at the into-tissue speed (mm).
+    NormalUnknownTranslation,
+    /// Near the skin with no normal bound: turning only braking (mrad).
+    NormalUnknownRotation,
+    /// Centre of pressure outside the probe face: no push along the probe axis, no turn of
+    /// the loaded edge inward beyond braking (mm).
+    EdgeLoad,
     /// Linearised joint positions within limits minus margin (rad).
     Joints,
 }
@@ -162,6 +171,9 @@ pub struct Decision {
     pub constraints: Vec<ConstraintReport>,
     /// Verifier verdict on the step actually sent (or on the last candidate tried).
     pub verification: Verification,
+    /// Verifier verdict on the QP's filtered step when it was rejected and a fallback was
+    /// tried instead (absent when the filtered step passed or no QP step was verified).
+    pub rejected_verification: Option<Verification>,
     /// Fallback used instead of the filtered step, and why.
     pub fallback: Option<FallbackReport>,
     /// The command sent, or a safe stop.

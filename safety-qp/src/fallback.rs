@@ -55,14 +55,16 @@ fn toward(from: Vector3<f64>, to: Vector3<f64>, max_change: f64) -> Vector3<f64>
     }
 }
 
-/// Fallbacks in the order to try them: retract first when the state already presses too hard
-/// or too deep, hold first otherwise.
+/// Fallbacks in the order to try them: retract first when the state already presses too hard,
+/// too deep or on the edge of the probe face (centre of pressure outside it), hold first
+/// otherwise.
 pub(crate) fn order(limits: &Limits, situation: &Situation) -> [FallbackKind; 2] {
     let too_hard = situation.normal_force_n > limits.force.hard_max_n;
     let too_deep = situation
         .distance_m
         .is_some_and(|d| d + limits.workspace.max_indentation_m < 0.0);
-    if too_hard || too_deep {
+    let edge_loaded = situation.loaded_edge_m(limits).is_some();
+    if too_hard || too_deep || edge_loaded {
         [FallbackKind::Retract, FallbackKind::Hold]
     } else {
         [FallbackKind::Hold, FallbackKind::Retract]

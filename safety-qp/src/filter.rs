@@ -139,6 +139,7 @@ impl SafetyFilter {
             solver: not_run(),
             constraints: Vec::new(),
             verification: Verification::unusable(),
+            rejected_verification: None,
             fallback: None,
             outcome: Outcome::SafeStop {
                 reason: String::new(),
@@ -167,12 +168,13 @@ impl SafetyFilter {
                         &filtered,
                         &self.limits_hash,
                     );
-                    let failures = verification.failures();
-                    decision.verification = verification;
                     if let Some(command) = command {
+                        decision.verification = verification;
                         decision.outcome = Outcome::Command(command);
                         return decision;
                     }
+                    let failures = verification.failures();
+                    decision.rejected_verification = Some(verification);
                     format!("verifier rejected the filtered step: {failures:?}")
                 }
                 None => format!("solver status {:?}", decision.solver.status),

@@ -36,6 +36,12 @@ pub struct ForceLimits {
     pub lateral_max_n: f64,
     /// Normal force above which the probe counts as in contact, N.
     pub contact_threshold_n: f64,
+    /// Largest offset of the centre of pressure from the probe face centre, in the face
+    /// plane, while the axial force is at least `contact_threshold_n`, m. The default is the
+    /// smaller half-width of a face of about 60 mm x 22 mm less 2 mm: in the worst direction
+    /// (across the narrow side) a centre of pressure farther out means the load sits on the
+    /// face's edge or the housing.
+    pub edge_cop_max_m: f64,
 }
 
 impl Default for ForceLimits {
@@ -47,6 +53,7 @@ impl Default for ForceLimits {
             reflex_n: 25.0,
             lateral_max_n: 10.0,
             contact_threshold_n: 1.0,
+            edge_cop_max_m: 0.009,
         }
     }
 }
@@ -418,7 +425,13 @@ impl Limits {
                 Looser::Above,
             ),
         ];
-        let more: [(&str, f64, f64, Looser); 3] = [
+        let more: [(&str, f64, f64, Looser); 4] = [
+            (
+                "force.edge_cop_max_m",
+                self.force.edge_cop_max_m,
+                d.force.edge_cop_max_m,
+                Looser::Above,
+            ),
             (
                 "speed.near_ramp_m",
                 self.speed.near_ramp_m,
@@ -628,12 +641,21 @@ mod tests {
         tighter.force.hard_max_n = 15.0;
         assert_eq!(tighter.validate(), Ok(()));
         assert_ne!(tighter.stable_hash(), limits.stable_hash());
+        let mut narrower = Limits::default();
+        narrower.force.edge_cop_max_m = 0.008;
+        assert_eq!(narrower.validate(), Ok(()));
+        assert_ne!(narrower.stable_hash(), limits.stable_hash());
     }
 
     #[test]
     fn nan_negative_inverted_and_looser_values_name_their_field() {
         type Mutation = fn(&mut Limits);
-        let cases: [(Mutation, &str); 9] = [
+        let cases: [(Mutation, &str); 11] = [
+            (
+                |l| l.force.edge_cop_max_m = f64::NAN,
+                "force.edge_cop_max_m",
+            ),
+            (|l| l.force.edge_cop_max_m = 0.012, "force.edge_cop_max_m"),
             (|l| l.force.hard_max_n = f64::NAN, "force.hard_max_n"),
             (|l| l.speed.near_m_s = -0.01, "speed.near_m_s"),
             (|l| l.force.scan_min_n = 12.0, "force.scan_max_n"),

@@ -29,6 +29,7 @@ use crate::limits::Limits;
 use crate::qp::{ConicProblem, Row};
 use crate::situation::Situation;
 use crate::state::FilterState;
+use crate::verifier::STILL_PER_TICK;
 use nalgebra::{UnitQuaternion, Vector3};
 
 /// QP units per SI unit (mm per m, mrad per rad).
@@ -208,6 +209,8 @@ impl PathBuilder<'_> {
         })
     }
 
+    /// Whether near-skin limits apply at step k: in contact, with no known surface, or when the
+    /// probe could be within the near distance after k free-space steps.
     fn near_at(&self, k: usize) -> bool {
         let s = self.situation;
         let travelled = self.limits.speed.free_m_s * s.dt * k as f64;
@@ -318,7 +321,15 @@ impl PathBuilder<'_> {
         if s.in_contact {
             self.add_lateral(problem, k);
         }
-        self.add_tilt(problem, k, w_dt);
+        match self.tilt_limit_rad(k) {
+            Some(limit_rad) if limit_rad > TILT_TIGHTEN_RAD => {
+                self.add_tilt(problem, k, w_dt, limit_rad)
+            }
+            _ => self.add_unknown_normal(problem, k),
+        }
+        if let Some(edge) = s.loaded_edge_m(l) {
+            self.add_edge(problem, k, &edge);
+        }
         self.add_joints(problem, k, w_dt);
     }
 
@@ -518,14 +529,115 @@ impl PathBuilder<'_> {
         }
     }
 
+    /// The tilt limit at step k about the reference axis, rad; `None` where no cone is left.
+    /// Far from the skin it is `θ_max` (the reference needs no bound there). Near it is
+    /// `θ_max - δ_k` for the state's normal bound, with `δ_k = error + growth · k v_max dt`:
+    /// the distance of step k from the commanded position is at most the sum of the step
+    /// lengths, each at most `v_max dt` by the speed rows (the limit ahead never exceeds this
+    /// tick's), a constant bound where the exact `|x_k|` would make the cone non-convex.
+    fn tilt_limit_rad(&self, k: usize) -> Option<f64> {
+        let tilt_max = self.limits.tilt_max_rad();
+        if !self.near_at(k) {
+            return Some(tilt_max);
+        }
+        let s = self.situation;
+        let travel_bound_m = k as f64 * s.v_max_m_s * s.dt;
+        self.state
+            .normal_bound
+            .tilt_limit_rad(tilt_max, travel_bound_m)
+    }
+
+    /// Near the skin with no cone left (normal bound unknown, or `θ_max - δ_k` at most the
+    /// tilt tightening), step k may only move along the current probe axis `z` and brake any
+    /// turn and sideways motion (the verifier's `normal_unknown_*` limits):
+    /// - rotation: `(ρ_k, ω_k + δ_k - δ_{k-1}) ∈ SOC`, `ρ_k = max(ε, |dphi_prev| - k α dt² / 2)`;
+    /// - sideways: `(ρ'_k, e1·dp_k, e2·dp_k) ∈ SOC` with `e1, e2` completing `z`,
+    ///   `ρ'_k = max(ε, |P dp_prev| - k a dt² / 2)` (`P` removes the part along `z`);
+    /// - approach: `v_into dt - z·dp_k >= 0` (the true normal may be anywhere, so the whole
+    ///   inward motion is held to the into-tissue speed).
+    ///
+    /// `ε` is the verifier's [`STILL_PER_TICK`]. Each radius falls by half of what the
+    /// acceleration rows let a step remove, so the rows stay feasible from a moving state and
+    /// the motion brakes to rest. The tilt row is left out: the axis cannot turn, so a tilt
+    /// recovery could only make the QP infeasible.
+    fn add_unknown_normal(&self, problem: &mut ConicProblem, k: usize) {
+        let (l, s) = (self.limits, self.situation);
+        let dt = s.dt;
+        let previous = &self.state.previous_step;
+        let z = s.probe_axis();
+        let (e1, e2) = crate::geometry::orthonormal_complement(&z);
+        let steps = k as f64;
+        let turn_mrad = braking_radius(
+            previous.dphi().norm() * MM,
+            l.acceleration.angular_rad_s2 * dt * dt * MM,
+            steps,
+        );
+        cone(
+            problem,
+            ConstraintKind::NormalUnknownRotation,
+            k - 1,
+            turn_mrad - TIGHTEN,
+            &self.rotation_step(k),
+        );
+        let dp_prev = previous.dp();
+        let sideways_mm = braking_radius(
+            (dp_prev - z * z.dot(&dp_prev)).norm() * MM,
+            l.acceleration.linear_m_s2 * dt * dt * MM,
+            steps,
+        );
+        let translation = self.translation_step(k);
+        problem.cone(
+            ConstraintKind::NormalUnknownTranslation,
+            k - 1,
+            true,
+            vec![
+                Row::with_bound(sideways_mm - TIGHTEN),
+                dot(&e1, &translation).row(),
+                dot(&e2, &translation).row(),
+            ],
+        );
+        let approach = Affine::constant(l.speed.into_tissue_m_s * dt * MM - TIGHTEN)
+            .plus(&dot(&z, &translation), -1.0);
+        problem.linear(
+            ConstraintKind::NormalUnknownTranslation,
+            k - 1,
+            true,
+            approach.row(),
+        );
+    }
+
+    /// Edge loading: with the measured centre of pressure `r` outside the probe face, step k
+    /// may not push the probe in along its measured axis `z`, nor turn the loaded edge point
+    /// in faster than braking (the verifier's `edge_load` limit):
+    /// - push: `ε - z·dp_k >= 0` (mm);
+    /// - turn: `ρ_k - u·dphi_k >= 0` with `u = r × z` (m), since the edge point moves in by
+    ///   `z·(dphi × r) = dphi·(r × z)`; in QP units `u·δ` (mrad times m) is mm, and
+    ///   `ρ_k = max(ε, u·dphi_prev - k α dt² |u| / 2)`.
+    fn add_edge(&self, problem: &mut ConicProblem, k: usize, edge_m: &Vector3<f64>) {
+        let (l, s) = (self.limits, self.situation);
+        let z = s.face_axis;
+        let push = Affine::constant(STILL_PER_TICK * MM - TIGHTEN)
+            .plus(&dot(&z, &self.translation_step(k)), -1.0);
+        problem.linear(ConstraintKind::EdgeLoad, k - 1, true, push.row());
+        let u = edge_m.cross(&z);
+        let turn_mm = braking_radius(
+            u.dot(&self.state.previous_step.dphi()) * MM,
+            l.acceleration.angular_rad_s2 * s.dt * s.dt * u.norm() * MM,
+            k as f64,
+        );
+        let turn = Affine::constant(turn_mm - TIGHTEN).plus(&dot(&u, &self.rotation_step(k)), -1.0);
+        problem.linear(ConstraintKind::EdgeLoad, k - 1, true, turn.row());
+    }
+
     /// Tilt: with `z' = z + δ × z` (z the reference pose's probe axis, δ in rad) and `e1, e2`
     /// completing the reference axis `r`, `(tan θ r·z', e1·z', e2·z') ∈ SOC` says the angle of
     /// `z'` from `r` is at most θ. Using `r·(δ×z) = δ·(z×r)`, every coordinate is affine in δ.
-    fn add_tilt(&self, problem: &mut ConicProblem, k: usize, w_dt: f64) {
+    /// The cone's angle is `limit_rad` (see [`Self::tilt_limit_rad`]) less [`TILT_TIGHTEN_RAD`].
+    fn add_tilt(&self, problem: &mut ConicProblem, k: usize, w_dt: f64, limit_rad: f64) {
         let s = self.situation;
         let r = s.reference_axis;
         let (e1, e2) = crate::geometry::orthonormal_complement(&r);
-        let tilt_qp = self.limits.tilt_max_rad() - TILT_TIGHTEN_RAD;
+        let tilt_qp = limit_rad - TILT_TIGHTEN_RAD;
         let tilt_now = crate::geometry::angle_between(&s.probe_axis(), &r);
         let tilt = if tilt_now > tilt_qp {
             // Recovery: demand half of what the axis can turn back by step k (all of the
@@ -625,6 +737,12 @@ impl PathBuilder<'_> {
             }
         }
     }
+}
+
+/// The bound on a motion that must brake to rest, at step k: `max(ε, previous - k per_step / 2)`
+/// in QP units, with `ε` the verifier's [`STILL_PER_TICK`] in QP units.
+fn braking_radius(previous: f64, per_step: f64, steps: f64) -> f64 {
+    (STILL_PER_TICK * MM).max(previous - 0.5 * steps * per_step)
 }
 
 /// Adds `(radius, e) ∈ SOC`, always solved.

@@ -1,11 +1,12 @@
-//! The physical reading of a [`FilterState`]: skin normal, surface distance, contact, which
-//! speed limits apply, Jacobian conditioning. Both the QP and the verifier start from this
-//! reading of the sensors; the verifier's independence is from the QP's formulation
-//! (matrices, linearisations, barriers, tightening), not from the state it is given.
+//! The physical reading of a [`FilterState`]: skin normal, surface distance, contact, centre of
+//! pressure, which speed limits apply, Jacobian conditioning. The QP builds its rows from this
+//! reading; the verifier shares the sensor values but decides for itself where contact is
+//! possible (its independence is from the QP's formulation: matrices, linearisations,
+//! barriers, tightening, and from the contact flags here).
 
 use crate::geometry::probe_axis;
 use crate::limits::Limits;
-use crate::state::FilterState;
+use crate::state::{FilterState, Wrench};
 use crate::surface::{BodySurface, SurfaceError};
 use nalgebra::{Isometry3, Matrix6, Vector3, Vector6};
 
@@ -37,10 +38,15 @@ pub(crate) struct Situation {
     pub(crate) normal_force_n: f64,
     /// Measured force in the skin's tangent plane, N.
     pub(crate) lateral_force_n: Vector3<f64>,
-    /// Whether the probe touches the skin (by force or by geometry).
+    /// Whether the probe touches the skin: a measured force of at least the contact threshold
+    /// in any direction (a force mostly tangential to a wrong normal estimate still counts),
+    /// or the commanded position on or below the surface.
     pub(crate) in_contact: bool,
-    /// Whether near-skin speed limits apply now.
-    pub(crate) near: bool,
+    /// Measured probe axis (into the patient), the normal of the probe face.
+    pub(crate) face_axis: Vector3<f64>,
+    /// Centre of pressure on the probe face relative to its centre, m, when the axial
+    /// compressive force is at least the contact threshold (see [`centre_of_pressure_m`]).
+    pub(crate) centre_of_pressure_m: Option<Vector3<f64>>,
     /// Singularity speed scale in (0, 1].
     pub(crate) speed_scale: f64,
     /// Translation speed limit this tick, m/s.
@@ -86,13 +92,9 @@ impl Situation {
         let distance_m = query.map(|q| q.distance_m);
         let surface_normal = query.map(|q| q.normal);
         let dt = state.tick_period_s;
-        let in_contact = normal_force_n >= limits.force.contact_threshold_n
+        let in_contact = force.norm() >= limits.force.contact_threshold_n
             || distance_m.is_some_and(|d| d <= 0.0);
-        // Near when touching, when the skin's position is unknown, or when one free-space step
-        // could bring the probe within the near distance (distance is 1-Lipschitz in position).
-        let near = in_contact
-            || distance_m
-                .is_none_or(|d| d - limits.speed.free_m_s * dt <= limits.speed.near_distance_m);
+        let face_axis = probe_axis(&measured);
 
         let j = &state.joints;
         let jacobian = Matrix6::from_fn(|r, c| j.jacobian[r][c]);
@@ -130,7 +132,12 @@ impl Situation {
             normal_force_n,
             lateral_force_n,
             in_contact,
-            near,
+            face_axis,
+            centre_of_pressure_m: centre_of_pressure_m(
+                &face_axis,
+                &state.measured_wrench,
+                limits.force.contact_threshold_n,
+            ),
             speed_scale,
             v_max_m_s: v_base * speed_scale,
             w_max_rad_s: limits.speed.angular_rad_s * speed_scale,
@@ -155,10 +162,34 @@ impl Situation {
         probe_axis(&self.commanded)
     }
 
+    /// The centre of pressure when it lies outside the probe face (edge loading), m.
+    pub(crate) fn loaded_edge_m(&self, limits: &Limits) -> Option<Vector3<f64>> {
+        self.centre_of_pressure_m
+            .filter(|r| r.norm().is_nan() || r.norm() > limits.force.edge_cop_max_m)
+    }
+
     /// Tangent-plane basis of the skin at the contact.
     pub(crate) fn tangent_basis(&self) -> (Vector3<f64>, Vector3<f64>) {
         crate::geometry::orthonormal_complement(&self.normal)
     }
+}
+
+/// Centre of pressure on the probe face, relative to the face centre (the TCP), m; `None`
+/// while the compressive axial force `F_a = -F·z` is below `threshold_n`.
+///
+/// The contact force `F` acts at a point `r` of the face plane (`r·z = 0`), so the torque
+/// about the TCP is `M = r × F`. Then `M × z = (r × F) × z = F (r·z) - r (F·z) = -r (F·z)
+/// = r F_a`, hence `r = (M × z) / F_a`, whatever the tangential part of `F` (it only adds
+/// torque along `z`, which `× z` removes).
+pub(crate) fn centre_of_pressure_m(
+    axis: &Vector3<f64>,
+    wrench: &Wrench,
+    threshold_n: f64,
+) -> Option<Vector3<f64>> {
+    let force = Vector3::from(wrench.force_n);
+    let torque = Vector3::from(wrench.torque_n_m);
+    let axial_n = -force.dot(axis);
+    (axial_n >= threshold_n).then(|| torque.cross(axis) / axial_n)
 }
 
 /// Translation speed limit at a commanded position `distance_m` from the skin, m/s.

@@ -78,6 +78,25 @@ pub enum NormalBound {
     Unknown,
 }
 
+impl NormalBound {
+    /// The tilt limit about the estimate at `travel_m` from the commanded position, rad:
+    /// `θ_max - δ` with `δ = error_rad + growth_rad_per_m · travel_m` (`δ = 0` when exact).
+    /// `None` where no cone is left: the bound is unknown, or `θ_max - δ <= 0` (or not a
+    /// number); then only motion along the probe axis is allowed near the skin.
+    pub fn tilt_limit_rad(&self, tilt_max_rad: f64, travel_m: f64) -> Option<f64> {
+        let delta_rad = match *self {
+            Self::Exact => 0.0,
+            Self::Within {
+                error_rad,
+                growth_rad_per_m,
+            } => error_rad + growth_rad_per_m * travel_m,
+            Self::Unknown => return None,
+        };
+        let limit_rad = tilt_max_rad - delta_rad;
+        (limit_rad > 0.0).then_some(limit_rad)
+    }
+}
+
 /// The filter's input state at one tick.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
