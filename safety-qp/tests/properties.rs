@@ -5,19 +5,10 @@
 mod common;
 
 use common::*;
-use nalgebra::{UnitQuaternion, Vector3};
 use proptest::prelude::*;
 use safety_qp::*;
 
 const CASES: u32 = 10_000;
-
-fn rotation_down_tilted(tilt_rad: f64, tilt_azimuth: f64, yaw: f64) -> [f64; 3] {
-    let axis = Vector3::new(tilt_azimuth.cos(), tilt_azimuth.sin(), 0.0);
-    let q = UnitQuaternion::from_scaled_axis(axis * tilt_rad)
-        * UnitQuaternion::from_scaled_axis(Vector3::x() * std::f64::consts::PI)
-        * UnitQuaternion::from_scaled_axis(Vector3::z() * yaw);
-    q.scaled_axis().into()
-}
 
 prop_compose! {
     /// A state inside the safe set: free space above the skin or pressed into it within the

@@ -47,6 +47,16 @@ pub fn probe_at(position: [f64; 3]) -> FilterState {
     }
 }
 
+/// Rotation vector of a probe pointing straight down, turned by `yaw` about its axis, then
+/// tilted by `tilt_rad` about the horizontal axis at `tilt_azimuth` (rad) from base x.
+pub fn rotation_down_tilted(tilt_rad: f64, tilt_azimuth: f64, yaw: f64) -> [f64; 3] {
+    let axis = Vector3::new(tilt_azimuth.cos(), tilt_azimuth.sin(), 0.0);
+    let q = UnitQuaternion::from_scaled_axis(axis * tilt_rad)
+        * UnitQuaternion::from_scaled_axis(Vector3::x() * std::f64::consts::PI)
+        * UnitQuaternion::from_scaled_axis(Vector3::z() * yaw);
+    q.scaled_axis().into()
+}
+
 /// The flat skin as a height map.
 pub fn flat_skin() -> SurfaceSpec {
     SurfaceSpec::HeightMap {

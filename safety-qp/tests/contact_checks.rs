@@ -1,0 +1,146 @@
+//! Checks that need no surface model: edge loading from the measured moment, and the
+//! verifier's own decision where contact is possible. Also the rejected QP step's verdict in
+//! the decision.
+
+mod common;
+
+use common::*;
+use safety_qp::*;
+
+fn filter() -> SafetyFilter {
+    SafetyFilter::new(Limits::default(), FilterSettings::default()).unwrap()
+}
+
+fn verdict(state: &FilterState, step: [f64; 6]) -> Verification {
+    check_step(state, &Limits::default(), &Step::from_array(step)).unwrap()
+}
+
+fn margin(verification: &Verification, limit: LimitKind) -> &LimitMargin {
+    verification
+        .margins
+        .iter()
+        .find(|m| m.limit == limit)
+        .unwrap_or_else(|| panic!("{limit:?} not checked: {verification:?}"))
+}
+
+/// Pressed 5 mm in with 10 N, pointing straight down, the centre of pressure `offset_m` along
+/// base x from the face centre: the torque about the TCP is `r × F` with `F = (0, 0, 10)`.
+fn loaded_at(offset_m: f64) -> FilterState {
+    let mut state = pressed(0.005, 10.0);
+    state.measured_wrench.torque_n_m = [0.0, -10.0 * offset_m, 0.0];
+    state
+}
+
+/// 0.2 mm further in (down).
+const PUSH: [f64; 6] = [0.0, 0.0, -0.0002, 0.0, 0.0, 0.0];
+/// 0.5 mm out (up).
+const RETRACT: [f64; 6] = [0.0, 0.0, 0.0005, 0.0, 0.0, 0.0];
+/// Turning about base y: the face point at +x moves down (`ω × r = (0, 0, -ω r)`), into the
+/// patient.
+const EDGE_IN: [f64; 6] = [0.0, 0.0, 0.0, 0.0, 0.005, 0.0];
+const EDGE_OUT: [f64; 6] = [0.0, 0.0, 0.0, 0.0, -0.005, 0.0];
+
+#[test]
+fn an_edge_load_refuses_pushing_in_and_turning_the_loaded_edge_in() {
+    // 12 mm from the centre: outside the 9 mm the face allows.
+    let state = loaded_at(0.012);
+    let pushed = verdict(&state, PUSH);
+    assert!(!margin(&pushed, LimitKind::EdgeLoad).passed, "{pushed:?}");
+    let edge = margin(&pushed, LimitKind::EdgeLoad);
+    assert!((edge.before.unwrap() - (0.009 - 0.012)).abs() < 1e-12);
+    assert!(!verdict(&state, EDGE_IN).passed);
+    assert!(verdict(&state, RETRACT).passed);
+    assert!(verdict(&state, EDGE_OUT).passed);
+    assert!(verdict(&state, [0.0; 6]).passed);
+}
+
+#[test]
+fn a_centre_of_pressure_inside_the_face_changes_nothing() {
+    let state = loaded_at(0.005);
+    for step in [PUSH, EDGE_IN, RETRACT] {
+        let verification = verdict(&state, step);
+        assert!(verification.passed, "{:?}", verification.failures());
+        assert!((margin(&verification, LimitKind::EdgeLoad).margin - 0.004).abs() < 1e-12);
+    }
+    let decision = filter().tick(&state, &PUSH);
+    assert_eq!(decision.solver.status, SolverStatus::NominalFeasible);
+    assert_eq!(decision.command().unwrap().step().to_array(), PUSH);
+}
+
+#[test]
+fn the_qp_stops_pushing_and_the_fallback_retracts_from_an_edge_load() {
+    let state = loaded_at(0.012);
+    let decision = filter().tick(&state, &PUSH);
+    assert!(decision.fallback.is_none(), "{:?}", decision.fallback);
+    let edge = decision
+        .constraints
+        .iter()
+        .find(|c| c.kind == ConstraintKind::EdgeLoad)
+        .expect("edge rows");
+    assert!(edge.active, "{edge:?}");
+    // No push beyond the verifier's 1e-8 m of standing still.
+    assert!(decision.command().unwrap().step().dp_m[2] >= -1e-8);
+    let fallen_back = filter().tick(&state, &[f64::NAN; 6]);
+    assert_eq!(
+        fallen_back.fallback.as_ref().and_then(|f| f.used),
+        Some(FallbackKind::Retract)
+    );
+    assert!(fallen_back.command().unwrap().step().dp_m[2] > 0.0);
+}
+
+#[test]
+fn a_large_tangential_force_far_above_the_skin_still_gets_the_contact_checks() {
+    // 100 mm above the skin, 15 N sideways, 0.5 N along the given normal: the normal
+    // component alone is below the 1 N contact threshold.
+    let mut state = probe_at([0.0, 0.0, SKIN_Z + 0.1]);
+    state.contact_normal = Some([0.0, 0.0, 1.0]);
+    state.measured_wrench.force_n = [15.0, 0.0, 0.5];
+    let inward = verdict(&state, [0.0, 0.0, -0.0004, 0.0, 0.0, 0.0]);
+    assert!(
+        inward.failures().contains(&LimitKind::IntoTissue),
+        "{inward:?}"
+    );
+    assert!(margin(&inward, LimitKind::ContactForce).passed);
+    assert!(verdict(&state, [0.0, 0.0, 0.0004, 0.0, 0.0, 0.0]).passed);
+    // Without the force the same step is free-space motion.
+    state.measured_wrench.force_n = [0.0; 3];
+    assert!(verdict(&state, [0.0, 0.0, -0.0004, 0.0, 0.0, 0.0]).passed);
+}
+
+#[test]
+fn a_rejected_filtered_step_keeps_its_verdict_next_to_the_fallbacks() {
+    // No surface known, so the verifier always checks the lateral force; the measured pose
+    // lags 4.5 mm behind in x. The QP (not in contact) has no lateral row and passes the
+    // nominal; the verifier predicts 2 N/mm x 5.3 mm = 10.6 N of shear against 10 N.
+    let mut state = probe_at([0.0, 0.0, 0.45]);
+    state.surface = None;
+    state.measured_pose.position_m[0] -= 0.0045;
+    let nominal = vec![0.0008, 0.0, 0.0, 0.0, 0.0, 0.0];
+    let decision = filter().tick(&state, &nominal);
+    assert_eq!(decision.solver.status, SolverStatus::NominalFeasible);
+    let rejected = decision
+        .rejected_verification
+        .as_ref()
+        .expect("the rejected verdict");
+    assert_eq!(rejected.failures(), vec![LimitKind::LateralForce]);
+    assert_eq!(
+        decision.fallback.as_ref().and_then(|f| f.used),
+        Some(FallbackKind::Hold)
+    );
+    assert!(decision.verification.passed);
+    // It is logged and replays bit for bit.
+    let request = FilterRequest {
+        state,
+        limits: Limits::default(),
+        settings: FilterSettings::default(),
+        nominal: Nominal::Step(nominal),
+    };
+    let logged = serde_json::to_value(request.evaluate().unwrap()).unwrap();
+    assert!(logged["tick"]["rejected_verification"]["margins"].is_array());
+    assert_eq!(replay(&request, &logged).unwrap(), None);
+    // A verified QP step leaves it empty.
+    let mut clean = request.clone();
+    clean.state.measured_pose = clean.state.commanded_pose;
+    let response = serde_json::to_value(clean.evaluate().unwrap()).unwrap();
+    assert!(response["tick"]["rejected_verification"].is_null());
+}
