@@ -58,7 +58,8 @@ impl Default for StiffnessBounds {
 /// With a bound `δ` the tilt limit is enforced as `θ_max - δ` about the estimate, so the true
 /// tilt stays within `θ_max` (spherical triangle inequality: `∠(z, n) <= ∠(z, n̂) + ∠(n̂, n)`).
 /// The bound grows with travel from the commanded position, because the normal turns with the
-/// surface's curvature. Far from the skin the reference is the vertical, which needs no bound.
+/// surface's curvature. It applies near the skin (where the near-skin speed limits apply); far
+/// from it no contact depends on the tilt, and the cone stays at `θ_max`.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, JsonSchema, Default)]
 #[serde(rename_all = "snake_case", deny_unknown_fields)]
 pub enum NormalBound {

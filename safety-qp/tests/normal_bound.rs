@@ -350,3 +350,38 @@ proptest! {
         }
     }
 }
+
+proptest! {
+    #![proptest_config(config(1_000))]
+
+    /// With an unknown normal near the skin every tick sends a command (the hold at least),
+    /// and what it sends turns and moves sideways no more than the previous step did (braking,
+    /// or the 1e-8 of standing still) and approaches along the axis at most at the into-tissue
+    /// speed (plus the same 1e-8 m).
+    #[test]
+    fn with_an_unknown_normal_near_the_skin_commands_move_only_along_the_axis_or_brake(
+        height in 0.0f64..0.015,
+        tilt in 0.0f64..0.7,
+        azimuth in -3.2f64..3.2,
+        prev in prop::array::uniform3(-0.0005f64..0.0005),
+        prev_rot in prop::array::uniform3(-0.01f64..0.01),
+        nominal in prop::array::uniform6(-0.004f64..0.004),
+    ) {
+        let mut state = probe_at([0.0, 0.0, SKIN_Z + height]);
+        state.commanded_pose.rotation_vector_rad = rotation_down_tilted(tilt, azimuth, 0.0);
+        state.measured_pose = state.commanded_pose;
+        state.normal_bound = NormalBound::Unknown;
+        state.previous_step = Step { dp_m: prev, dphi_rad: prev_rot };
+        let decision = filter().tick(&state, &nominal);
+        let command = decision.command();
+        prop_assert!(command.is_some(), "{:?}", decision.outcome);
+        let step = command.unwrap().step();
+        let z = axis(&state.commanded_pose);
+        let sideways = |dp: Vector3<f64>| (dp - z * z.dot(&dp)).norm();
+        let previous = state.previous_step;
+        prop_assert!(step.dphi().norm() <= previous.dphi().norm().max(1e-8));
+        prop_assert!(sideways(step.dp()) <= sideways(previous.dp()).max(1e-8));
+        let into_tissue = Limits::default().speed.into_tissue_m_s * DT;
+        prop_assert!(z.dot(&step.dp()) <= into_tissue + 1e-8);
+    }
+}

@@ -204,6 +204,38 @@ fn joints_bind_at_the_limit_margin() {
     );
 }
 
+#[test]
+fn normal_unknown_rows_bind_for_sideways_and_turning_steps_only() {
+    let mut state = probe_at([0.0, 0.0, SKIN_Z + 0.005]);
+    state.normal_bound = NormalBound::Unknown;
+    // Pointing straight down: along the axis is along -z.
+    binds_and_not(
+        ConstraintKind::NormalUnknownTranslation,
+        &state,
+        [0.0005, 0.0, 0.0, 0.0, 0.0, 0.0],
+        [0.0, 0.0, -0.0002, 0.0, 0.0, 0.0],
+    );
+    binds_and_not(
+        ConstraintKind::NormalUnknownRotation,
+        &state,
+        [0.0, 0.0, 0.0, 0.0, 0.0, 0.005],
+        [0.0, 0.0, 0.0002, 0.0, 0.0, 0.0],
+    );
+}
+
+#[test]
+fn edge_load_binds_for_a_push_only() {
+    // 10 N at 12 mm from the face centre, beyond the 9 mm the face allows.
+    let mut state = pressed(0.005, 10.0);
+    state.measured_wrench.torque_n_m = [0.0, -0.12, 0.0];
+    binds_and_not(
+        ConstraintKind::EdgeLoad,
+        &state,
+        [0.0, 0.0, -0.0002, 0.0, 0.0, 0.0],
+        [0.0, 0.0, 0.0005, 0.0, 0.0, 0.0],
+    );
+}
+
 /// Asserts the verifier rejects `step` in `state` for `limit`.
 fn rejects(state: &FilterState, step: [f64; 6], limit: LimitKind) {
     let verdict = check_step(state, &Limits::default(), &Step::from_array(step)).unwrap();
