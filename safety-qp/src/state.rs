@@ -58,7 +58,8 @@ impl Default for StiffnessBounds {
 /// With a bound `δ` the tilt limit is enforced as `θ_max - δ` about the estimate, so the true
 /// tilt stays within `θ_max` (spherical triangle inequality: `∠(z, n) <= ∠(z, n̂) + ∠(n̂, n)`).
 /// The bound grows with travel from the commanded position, because the normal turns with the
-/// surface's curvature. Far from the skin the reference is the vertical, which needs no bound.
+/// surface's curvature. It applies near the skin (where the near-skin speed limits apply); far
+/// from it no contact depends on the tilt, and the cone stays at `θ_max`.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, JsonSchema, Default)]
 #[serde(rename_all = "snake_case", deny_unknown_fields)]
 pub enum NormalBound {
@@ -76,6 +77,25 @@ pub enum NormalBound {
     /// skin, only slow motion along the probe axis (approach, retract) and holding still.
     #[default]
     Unknown,
+}
+
+impl NormalBound {
+    /// The tilt limit about the estimate at `travel_m` from the commanded position, rad:
+    /// `θ_max - δ` with `δ = error_rad + growth_rad_per_m · travel_m` (`δ = 0` when exact).
+    /// `None` where no cone is left: the bound is unknown, or `θ_max - δ <= 0` (or not a
+    /// number); then only motion along the probe axis is allowed near the skin.
+    pub fn tilt_limit_rad(&self, tilt_max_rad: f64, travel_m: f64) -> Option<f64> {
+        let delta_rad = match *self {
+            Self::Exact => 0.0,
+            Self::Within {
+                error_rad,
+                growth_rad_per_m,
+            } => error_rad + growth_rad_per_m * travel_m,
+            Self::Unknown => return None,
+        };
+        let limit_rad = tilt_max_rad - delta_rad;
+        (limit_rad > 0.0).then_some(limit_rad)
+    }
 }
 
 /// The filter's input state at one tick.
