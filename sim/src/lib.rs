@@ -15,6 +15,7 @@
 pub mod anatomy;
 pub mod camera;
 pub mod closed_loop;
+pub mod contact;
 pub mod expert;
 pub mod frame;
 pub mod geometry;
@@ -33,6 +34,9 @@ pub use camera::{
 pub use closed_loop::{
     EpisodeResult, LoopConfig, LoopError, SpeedLimits, TickRecord, clamp_step, run_episode,
     run_episode_recorded,
+};
+pub use contact::{
+    FACE_NODES_X, FACE_NODES_Y, FRICTION_REGULARISATION_M_S, Skin, TissueLaw, face_contact,
 };
 pub use expert::{EXPERT_CHUNK_LENGTH, Expert, ExpertSpeeds, TICK_S};
 pub use frame::{CAMERA_SIZE, ImageRenderer, SimImages, observation};

@@ -8,9 +8,11 @@
 //! every target of the five tasks within 0.35-0.6 m of the base axis (UR7e reach 0.85 m).
 
 use crate::anatomy::Anatomy;
+pub use crate::contact::ContactDetail;
+use crate::contact::{Skin, TissueLaw, face_contact};
 use crate::subject::Subject;
 use hw_ur7e::{ContactSample, Environment};
-use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
 /// Characteristic indentation of the stiffening law, m: tangent stiffness is `k (1 + d / D0)`.
 pub const STIFFENING_DEPTH_M: f64 = 0.02;
@@ -88,19 +90,6 @@ impl SuddenMotion {
     }
 }
 
-/// Everything the contact model computes for one probe pose.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct ContactDetail {
-    /// The wrench the twin's force sensor reads.
-    pub sample: ContactSample,
-    /// Deepest skin indentation under the face, m (0 without contact).
-    pub indentation_m: f64,
-    /// Outward skin normal at the contact, base frame.
-    pub normal: Vector3<f64>,
-    /// Force along the probe axis pressing the probe back, N (`-F . z_tcp`).
-    pub axial_force_n: f64,
-}
-
 /// A regular grid of surface heights in the robot base frame: `heights_m[iy * nx + ix]` is the
 /// base-frame `z` of the top surface (skin, else bed) at `x = origin_m[0] + ix * spacing_m`,
 /// `y = origin_m[1] + iy * spacing_m`.
@@ -141,8 +130,6 @@ impl HeightMap {
     }
 }
 
-/// Number of sample points across the probe face used by the contact model.
-const FACE_SAMPLES: usize = 9;
 /// A face point closer than this to the skin (gel layer) still couples acoustically, m.
 pub const GEL_TOLERANCE_M: f64 = 0.0005;
 
@@ -215,15 +202,21 @@ impl VirtualPatient {
         (k, k * (1.0 + d / d0))
     }
 
-    /// Normal force of the tissue law for indentation `d` (m) and indentation rate `rate` (m/s).
-    pub fn normal_force_n(&self, indentation_m: f64, rate_m_s: f64) -> f64 {
-        if indentation_m <= 0.0 {
-            return 0.0;
+    /// The subject's tissue law (whole-probe stiffness with stiffening, damping, friction).
+    pub fn tissue_law(&self) -> TissueLaw {
+        TissueLaw {
+            stiffness_n_m: self.subject.stiffness_n_per_mm * 1000.0,
+            stiffening_depth_m: STIFFENING_DEPTH_M,
+            damping_n_s_m: self.subject.damping_n_s_m,
+            friction: self.subject.friction,
         }
-        let k = self.subject.stiffness_n_per_mm * 1000.0;
-        let spring =
-            k * (indentation_m + indentation_m * indentation_m / (2.0 * STIFFENING_DEPTH_M));
-        (spring + self.subject.damping_n_s_m * rate_m_s).max(0.0)
+    }
+
+    /// Normal force of the tissue law for indentation `d` (m) and indentation rate `rate` (m/s):
+    /// the axial force of the probe pressed straight into a flat skin with its face centre at
+    /// that indentation.
+    pub fn normal_force_n(&self, indentation_m: f64, rate_m_s: f64) -> f64 {
+        self.tissue_law().normal_force_n(indentation_m, rate_m_s)
     }
 
     /// Face points (base frame) and their signed skin distances (m, negative inside) at `time_s`.
@@ -246,74 +239,19 @@ impl VirtualPatient {
             .collect()
     }
 
-    /// The contact model: nonlinear spring-damper on the deepest indentation under the face,
-    /// force along the local skin normal, Coulomb friction (regularised below 2 mm/s) against
-    /// the sliding velocity, torque from the centre of pressure.
+    /// The contact model ([`crate::contact::face_contact`]): the subject's tissue law as a
+    /// Winkler pressure over the probe face, each element pushing back along its own face normal,
+    /// Coulomb friction (regularised below 2 mm/s) against the sliding velocity, torque about the
+    /// TCP from the pressure distribution. The skin's own motion (breathing, sudden motion)
+    /// enters the damping through the indentation rate.
     pub fn contact_detail(
         &self,
         tcp: &Isometry3<f64>,
         velocity_m_s: &Vector3<f64>,
         time_s: f64,
     ) -> ContactDetail {
-        let half = 0.5 * self.probe.fov_rad;
-        let thetas: Vec<f64> = (0..FACE_SAMPLES)
-            .map(|i| -half + 2.0 * half * i as f64 / (FACE_SAMPLES - 1) as f64)
-            .collect();
-        let faces = self.face_distances(tcp, time_s, &thetas);
-        let (mut deepest, mut normal) = (0.0, Vector3::z());
-        let (mut weight, mut centre) = (0.0, Vector3::zeros());
-        for (point, sd, n) in &faces {
-            let pen = -sd;
-            if pen > deepest {
-                deepest = pen;
-                normal = *n;
-            }
-            if pen > 0.0 {
-                weight += pen;
-                centre += point.coords * pen;
-            }
-        }
-        let axis = tcp.rotation * Vector3::z();
-        if deepest <= 0.0 {
-            return ContactDetail {
-                sample: ContactSample::free(),
-                indentation_m: 0.0,
-                normal,
-                axial_force_n: 0.0,
-            };
-        }
-        // The skin moves too (breathing, sudden motion): use the relative velocity.
-        let dt = 1e-3;
-        let skin_rate = {
-            let here = tcp.translation.vector;
-            let p0 = self
-                .patient_pose_at(time_s)
-                .inverse_transform_point(&Point3::from(here));
-            let p1 = self
-                .patient_pose_at(time_s + dt)
-                .inverse_transform_point(&Point3::from(here));
-            let s0 = self.breathing_state(time_s);
-            let s1 = self.breathing_state(time_s + dt);
-            let (d0, _) = self.anatomy.torso.signed_distance(&p0.coords, s0);
-            let (d1, _) = self.anatomy.torso.signed_distance(&p1.coords, s1);
-            (d0 - d1) / dt
-        };
-        let rate = -velocity_m_s.dot(&normal) + skin_rate;
-        let fn_n = self.normal_force_n(deepest, rate);
-        let v_t = velocity_m_s - normal * velocity_m_s.dot(&normal);
-        let friction = -v_t * (self.subject.friction * fn_n / (v_t.norm() + 0.002));
-        let force = normal * fn_n + friction;
-        let cop = centre / weight - tcp.translation.vector;
-        ContactDetail {
-            sample: ContactSample {
-                force_n: force,
-                torque_n_m: cop.cross(&force),
-                in_contact: true,
-            },
-            indentation_m: deepest,
-            normal,
-            axial_force_n: -force.dot(&axis),
-        }
+        let skin = PatientSkin::new(self, time_s);
+        face_contact(&self.probe, &self.tissue_law(), &skin, tcp, velocity_m_s)
     }
 
     /// The body surface (skin where the torso is, bed top elsewhere) as a base-frame height map
@@ -418,6 +356,50 @@ impl VirtualPatient {
     }
 }
 
+/// The patient's skin at one instant, as the contact model sees it (the patient pose kept as
+/// a rotation matrix: the contact model evaluates a few dozen points per call).
+struct PatientSkin<'a> {
+    patient: &'a VirtualPatient,
+    time_s: f64,
+    /// Patient to base rotation.
+    rotation: Rotation3<f64>,
+    /// Patient origin in the base frame, m.
+    origin_m: Vector3<f64>,
+    state: f64,
+}
+
+impl<'a> PatientSkin<'a> {
+    fn new(patient: &'a VirtualPatient, time_s: f64) -> Self {
+        let pose = patient.patient_pose_at(time_s);
+        PatientSkin {
+            patient,
+            time_s,
+            rotation: pose.rotation.to_rotation_matrix(),
+            origin_m: pose.translation.vector,
+            state: patient.breathing_state(time_s),
+        }
+    }
+}
+
+impl Skin for PatientSkin<'_> {
+    fn signed_distance(&self, point: &Point3<f64>) -> (f64, Vector3<f64>) {
+        let p = self
+            .rotation
+            .inverse_transform_vector(&(point.coords - self.origin_m));
+        let (sd, n) = self.patient.anatomy.torso.signed_distance(&p, self.state);
+        (sd, self.rotation * n)
+    }
+
+    fn advance_rate_m_s(&self, point: &Point3<f64>) -> f64 {
+        let dt = 1e-3;
+        let later = self.patient.patient_pose_at(self.time_s + dt);
+        let p = later.inverse_transform_point(point);
+        let s = self.patient.breathing_state(self.time_s + dt);
+        let (d1, _) = self.patient.anatomy.torso.signed_distance(&p.coords, s);
+        (self.signed_distance(point).0 - d1) / dt
+    }
+}
+
 impl Environment for VirtualPatient {
     fn contact(
         &mut self,
@@ -468,6 +450,37 @@ mod tests {
         }
         let (k_lo, k_hi) = p.stiffness_bounds_n_per_m(20.0);
         assert!(k_lo >= 200.0 && k_hi <= 2000.0 * 2.0 && k_lo < k_hi);
+    }
+
+    #[test]
+    fn a_probe_tilted_across_its_face_shows_the_tilt_in_the_moment() {
+        let mut p = patient();
+        p.breathing_enabled = false;
+        let straight = pressed(&p, 0.004, 0.0);
+        let c0 = p.contact_detail(&straight, &Vector3::zeros(), 0.0);
+        // On the midline the skin is symmetric under the face: the CoP stays near the centre.
+        assert!(c0.centre_of_pressure_tcp_m.xy().norm() < 1e-4);
+        let tilt = 8f64.to_radians();
+        let tilted = Isometry3::from_parts(
+            straight.translation,
+            straight.rotation * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), tilt),
+        );
+        let c = p.contact_detail(&tilted, &Vector3::zeros(), 0.0);
+        let f = c.sample.force_n;
+        let axis = tilted.rotation * Vector3::z();
+        // Across the flat face direction the force follows the probe axis, not the skin normal.
+        assert!(
+            f.angle(&-axis) < 0.2 * tilt,
+            "{:.2} deg",
+            f.angle(&-axis).to_degrees()
+        );
+        assert!(f.angle(&c.normal) > 0.8 * tilt);
+        // The tilt shows in the moment: Winkler e = phi w^2 / (12 d) = 1.4 mm at 8 deg, 4 mm.
+        let w = 2.0 * p.probe.body_half_y_m;
+        let e = tilt * w * w / (12.0 * 0.004);
+        let cop = c.centre_of_pressure_tcp_m.y.abs();
+        assert!(cop > 0.5 * e && cop < 2.0 * e, "CoP {} mm", cop * 1e3);
+        assert!(c.sample.torque_n_m.norm() > 0.5 * e * f.norm());
     }
 
     #[test]
