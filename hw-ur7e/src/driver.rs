@@ -4,15 +4,34 @@
 //! inverse kinematics nearest the last command, and writes joint targets, a fresh heartbeat and
 //! the mode to our control program's input registers.
 //!
-//! The only way to move the arm toward a new pose is [`Driver::command`] with a
-//! [`safety_qp::VerifiedCommand`]. The driver's own motions are a stop and a short back-off along
-//! the probe axis (after a force reflex, or [`Driver::retract`]). Every fault latches: motion
-//! resumes only after a deliberate [`Driver::rearm`], never on its own.
+//! The only motion API is [`Driver::command`] with a [`safety_qp::VerifiedCommand`]. The driver
+//! moves the arm on its own in two ways only, both safe without the verifier:
+//!
+//! - **stopping** (after [`Driver::stop`], any fault, or the command deadline): mode HOLD, in which
+//!   the control program decelerates the arm with `stopj` at
+//!   [`contract::STOP_DECEL_RAD_S2`](crate::contract::STOP_DECEL_RAD_S2). A stop only removes
+//!   kinetic energy, never adds a new direction of motion;
+//! - **the force reflex's back-off**: [`DriverConfig::back_off_m`] (at most [`BACK_OFF_MAX_M`])
+//!   along the probe axis away from the patient at [`DriverConfig::back_off_speed_m_s`]. It moves
+//!   away from the only thing the probe presses on, lowers the contact force, and is short and
+//!   slow; the joint-limit, joint-step and tracking monitors still apply to it.
+//!
+//! **Command deadline.** While tracking, the supervisor must send a new command within
+//! [`DriverConfig::command_deadline_s`] of the previous one (monotonic time against a real-time
+//! robot, robot time with `tick_sync`). Past the deadline the driver latches
+//! [`Fault::CommandDeadline`] and stops, so that a stalled supervisor never leaves the arm
+//! servoing unwatched. A supervisor that means to stand still calls [`Driver::stop`].
+//!
+//! **Receipt time.** Every [`RobotState`] carries [`RobotState::received_mono_ns`], the
+//! monotonic time the cycle thread read it; [`Driver::measurement_age_s`] is a state's age now.
+//!
+//! Every fault latches: motion resumes only after a deliberate [`Driver::rearm`], never on its
+//! own.
 
 use std::net::{SocketAddr, ToSocketAddrs};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TrySendError};
-use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard, OnceLock};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -61,6 +80,30 @@ pub const INPUT_NAMES: [&str; 9] = [
     "input_double_register_30",
 ];
 
+/// Largest force-reflex back-off accepted in [`DriverConfig::back_off_m`], m.
+pub const BACK_OFF_MAX_M: f64 = 0.05;
+
+/// Nanoseconds on this process's monotonic clock: since a fixed instant taken once per process
+/// (the first call, or the first [`Driver::connect`]). Comparable across threads and drivers of
+/// one process, meaningless across processes or runs.
+pub fn monotonic_ns() -> u64 {
+    mono_ns_at(Instant::now())
+}
+
+fn mono_epoch() -> Instant {
+    static EPOCH: OnceLock<Instant> = OnceLock::new();
+    *EPOCH.get_or_init(Instant::now)
+}
+
+fn mono_ns_at(t: Instant) -> u64 {
+    u64::try_from(t.saturating_duration_since(mono_epoch()).as_nanos()).unwrap_or(u64::MAX)
+}
+
+fn ns_to_s(ns: u64) -> f64 {
+    // Exact to the nanosecond below 2^53 ns (104 days).
+    ns as f64 * 1e-9
+}
+
 /// Driver configuration.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -89,12 +132,18 @@ pub struct DriverConfig {
     pub joint_margin_rad: f64,
     /// Time to reach each new target (one 15 Hz tick), s.
     pub target_period_s: f64,
-    /// Back-off distance after a force reflex, m.
+    /// Back-off distance after a force reflex, m (0 to [`BACK_OFF_MAX_M`]; 0: no back-off).
     pub back_off_m: f64,
-    /// Back-off and retract speed, m/s.
+    /// Back-off speed, m/s.
     pub back_off_speed_m_s: f64,
-    /// Largest retract distance accepted, m.
-    pub retract_max_m: f64,
+    /// Longest silence between commands while tracking, s: past it the driver stops the arm
+    /// and latches [`Fault::CommandDeadline`]. Measured on the monotonic clock from the
+    /// command's arrival to a state's receipt; with `tick_sync` on the robot clock from the
+    /// state the command was taken at (a lock-step clock stands still while the supervisor
+    /// computes, so wall time there says nothing). Must be positive, finite and longer than
+    /// `target_period_s`. Default 0.2 s: three ticks at 15 Hz, so two late or lost ticks are
+    /// tolerated and a third is not.
+    pub command_deadline_s: f64,
     /// Largest joint speed the driver commands, rad/s.
     pub max_joint_speed_rad_s: f64,
     /// Time allowed for connecting, uploading and arming, s.
@@ -128,7 +177,7 @@ impl Default for DriverConfig {
             target_period_s: 1.0 / 15.0,
             back_off_m: 0.005,
             back_off_speed_m_s: 0.01,
-            retract_max_m: 0.05,
+            command_deadline_s: 3.0 / 15.0,
             max_joint_speed_rad_s: 1.0,
             startup_timeout_s: 5.0,
             tick_sync: false,
@@ -160,7 +209,7 @@ impl DriverConfig {
             .ok_or_else(|| DriverError::Config(format!("host `{}` resolves to nothing", self.host)))
     }
 
-    fn validate(&self) -> Result<(), DriverError> {
+    pub(crate) fn validate(&self) -> Result<(), DriverError> {
         let checks = [
             ("reflex_force_n", self.reflex_force_n),
             ("program_reflex_force_n", self.program_reflex_force_n),
@@ -172,6 +221,7 @@ impl DriverConfig {
             ("max_joint_speed_rad_s", self.max_joint_speed_rad_s),
             ("startup_timeout_s", self.startup_timeout_s),
             ("tick_sync_timeout_s", self.tick_sync_timeout_s),
+            ("command_deadline_s", self.command_deadline_s),
         ];
         for (name, v) in checks {
             if !(v.is_finite() && v > 0.0) {
@@ -185,13 +235,16 @@ impl DriverConfig {
                 "clock_gate needs tick_sync (a lock-step twin)".into(),
             ));
         }
-        if !(self.back_off_m >= 0.0
-            && self.retract_max_m >= self.back_off_m
-            && self.joint_margin_rad >= 0.0)
-        {
-            return Err(DriverError::Config(
-                "back_off_m, retract_max_m or joint_margin_rad out of range".into(),
-            ));
+        if self.command_deadline_s <= self.target_period_s {
+            return Err(DriverError::Config(format!(
+                "command_deadline_s ({} s) must be longer than target_period_s ({} s)",
+                self.command_deadline_s, self.target_period_s
+            )));
+        }
+        if !((0.0..=BACK_OFF_MAX_M).contains(&self.back_off_m) && self.joint_margin_rad >= 0.0) {
+            return Err(DriverError::Config(format!(
+                "back_off_m must lie in [0, {BACK_OFF_MAX_M}] m and joint_margin_rad be >= 0"
+            )));
         }
         Ok(())
     }
@@ -231,6 +284,12 @@ pub enum Fault {
     },
     /// A target the driver could not follow safely (unreachable, joint jump, limits).
     InvalidTarget(String),
+    /// No command arrived within [`DriverConfig::command_deadline_s`] while tracking (the
+    /// driver stops the arm).
+    CommandDeadline {
+        /// Time since the last command, s (monotonic, or robot time with `tick_sync`).
+        silent_s: f64,
+    },
     /// The RTDE connection failed.
     Connection(String),
 }
@@ -311,6 +370,10 @@ pub struct RobotState {
     pub heartbeat_echo: i32,
     /// Contract version reported by the program.
     pub contract_version: i32,
+    /// When the driver's cycle thread read this package off the socket, ns on this process's
+    /// monotonic clock ([`monotonic_ns`]). Not reproducible across runs: keep it out of records
+    /// that a replay compares. See [`Driver::measurement_age_s`].
+    pub received_mono_ns: u64,
 }
 
 impl RobotState {
@@ -361,6 +424,7 @@ impl RobotState {
             program_status: Status::from_code(i32_(15)?),
             heartbeat_echo: i32_(16)?,
             contract_version: i32_(17)?,
+            received_mono_ns: 0,
         };
         let finite = s.timestamp_s.is_finite()
             && s.q
@@ -436,6 +500,8 @@ struct Core {
     clock_gate_s: Option<f64>,
     /// Robot time the current protective stop began.
     protective_since_s: Option<f64>,
+    /// Monotonic time the last command was taken, ns.
+    commanded_at_ns: u64,
     #[cfg(test)]
     stall: Option<Duration>,
 }
@@ -485,6 +551,7 @@ impl Driver {
     /// the cycle thread, upload the control program and wait until it reports READY.
     pub fn connect(cfg: DriverConfig) -> Result<Driver, DriverError> {
         cfg.validate()?;
+        mono_epoch();
         let rtde = cfg.addr(cfg.rtde_port)?;
         let secondary = cfg.addr(cfg.secondary_port)?;
         let dashboard = cfg.addr(cfg.dashboard_port)?;
@@ -524,6 +591,7 @@ impl Driver {
                 next_tick_s: None,
                 clock_gate_s: cfg.clock_gate.then_some(0.0),
                 protective_since_s: None,
+                commanded_at_ns: 0,
                 #[cfg(test)]
                 stall: None,
             }),
@@ -661,6 +729,31 @@ impl Driver {
         self.inner.changed.notify_all();
     }
 
+    /// The age of `state` now, s: what a safety check built on it must assume about how old
+    /// its measurements are.
+    ///
+    /// Against a real-time robot: monotonic now minus the state's receipt
+    /// ([`RobotState::received_mono_ns`]), so it counts every delay after the package was read
+    /// (queues, the supervisor's own computation). With `tick_sync` (a lock-step twin): the
+    /// newest robot time this driver has seen minus the state's `timestamp_s`. The lock-step
+    /// robot does not move while the supervisor computes (its clock waits at the tick
+    /// boundary and the clock gate), so the wall time spent meanwhile does not age the
+    /// measurement: what ages it is robot time passing, in which the arm and the patient move.
+    /// Never negative; a state this driver did not receive reads as old as the process.
+    pub fn measurement_age_s(&self, state: &RobotState) -> f64 {
+        if self.inner.cfg.tick_sync {
+            let newest_s = self
+                .inner
+                .core()
+                .state
+                .as_ref()
+                .map_or(state.timestamp_s, |s| s.timestamp_s);
+            (newest_s - state.timestamp_s).max(0.0)
+        } else {
+            ns_to_s(monotonic_ns().saturating_sub(state.received_mono_ns))
+        }
+    }
+
     /// The latched fault, if any.
     pub fn fault(&self) -> Option<Fault> {
         self.inner.core().fault.clone()
@@ -686,13 +779,13 @@ impl Driver {
             .collect()
     }
 
-    /// Move toward a verified target: the arm reaches `target` one target period after this
-    /// call (robot time), along a straight line from where it is commanded now.
-    /// The only way to move the arm toward a new pose: a command the safety verifier minted.
-    /// The arm reaches its target one target period (robot time) after the command is taken,
-    /// along a straight line from where it is commanded now. Refused while a fault is latched,
-    /// before the program is armed, for a tick not newer than the last, or for an unreachable
-    /// target.
+    /// The only motion API: move toward a target the safety verifier minted. The arm reaches
+    /// its target one target period (robot time) after the command is taken, along a straight
+    /// line from where it is commanded now, and holds it until the next command. The next
+    /// command must follow within [`DriverConfig::command_deadline_s`], or the driver stops the
+    /// arm and latches [`Fault::CommandDeadline`]; to stand still, call [`Driver::stop`].
+    /// Refused while a fault is latched, before the program is armed, for a tick not newer
+    /// than the last, or for an unreachable target.
     pub fn command(&self, command: safety_qp::VerifiedCommand) -> Result<(), DriverError> {
         let pose = command.target_pose();
         let r = self.command_pose(command.tick(), pose);
@@ -740,41 +833,18 @@ impl Driver {
             duration_s: self.inner.cfg.target_period_s,
         });
         core.last_tick = Some(tick);
+        core.commanded_at_ns = monotonic_ns();
         drop(core);
         self.inner.changed.notify_all();
         Ok(())
     }
 
-    /// Stop: hold where the arm is (the program decelerates it).
+    /// Stop: hold where the arm is (the program decelerates it with `stopj`). No command is
+    /// then due: the command deadline applies only while tracking.
     pub fn stop(&self) {
         let mut core = self.inner.core();
         core.plan = Plan::Hold;
         core.event("stop requested".into());
-    }
-
-    /// Back off `distance_m` along the probe axis (away from the patient) at the configured
-    /// back-off speed. Allowed after a force reflex; refused after any other fault.
-    pub fn retract(&self, distance_m: f64) -> Result<(), DriverError> {
-        let cfg = &self.inner.cfg;
-        if !(distance_m.is_finite() && distance_m > 0.0 && distance_m <= cfg.retract_max_m) {
-            return Err(DriverError::Config(format!(
-                "retract distance {distance_m} m outside (0, {}] m",
-                cfg.retract_max_m
-            )));
-        }
-        let mut core = self.inner.core();
-        match &core.fault {
-            None | Some(Fault::ForceReflex { .. }) => {}
-            Some(f) => return Err(DriverError::Faulted(f.clone())),
-        }
-        if !core.armed {
-            return Err(DriverError::NotReady("control program not armed".into()));
-        }
-        let seg = retract_segment(&self.inner, &core, distance_m)
-            .ok_or_else(|| DriverError::NotReady("no robot state yet".into()))?;
-        core.plan = Plan::Retract(seg);
-        core.event(format!("retract {distance_m} m"));
-        Ok(())
     }
 
     /// Zero the force/torque sensor (the arm must be holding still).
@@ -904,7 +974,7 @@ impl Drop for Driver {
     }
 }
 
-fn retract_segment(inner: &Inner, core: &Core, distance_m: f64) -> Option<Segment> {
+fn back_off_segment(inner: &Inner, core: &Core, distance_m: f64) -> Option<Segment> {
     let state = core.state.as_ref()?;
     let q = core.last_cmd_q.unwrap_or(state.q);
     let from = match core.plan {
@@ -954,7 +1024,7 @@ fn monitors(inner: &Inner, core: &mut Core, s: &RobotState, prev_t: Option<f64>)
         if was_clear
             && core.armed
             && cfg.back_off_m > 0.0
-            && let Some(seg) = retract_segment(inner, core, cfg.back_off_m)
+            && let Some(seg) = back_off_segment(inner, core, cfg.back_off_m)
         {
             core.plan = Plan::Retract(seg);
         }
@@ -969,6 +1039,25 @@ fn monitors(inner: &Inner, core: &mut Core, s: &RobotState, prev_t: Option<f64>)
             .fold(0.0, f64::max);
         if error_rad > cfg.tracking_error_rad {
             core.trip(Fault::Tracking { error_rad });
+        }
+    }
+    if let Plan::Track(seg) = core.plan
+        && core.fault.is_none()
+    {
+        // The segment ends one target period after its command and the deadline is longer,
+        // so at the deadline the commanded path is already at rest: the stop (mode HOLD)
+        // only ends the servo's settling.
+        let silent_s = if cfg.tick_sync {
+            s.timestamp_s - seg.t0_s
+        } else {
+            ns_to_s(s.received_mono_ns.saturating_sub(core.commanded_at_ns))
+        };
+        if silent_s > cfg.command_deadline_s {
+            core.trip(Fault::CommandDeadline { silent_s });
+            core.event(format!(
+                "command deadline: no command for {silent_s:.3} s (deadline {} s): stopping",
+                cfg.command_deadline_s
+            ));
         }
     }
     if !inner.kin.within_limits(&s.q, cfg.joint_margin_rad) {
@@ -1159,7 +1248,10 @@ fn cycle_loop(inner: &Inner, mut client: RtdeClient, outputs: &Recipe, inputs: &
             continue;
         };
         let state = match parsed {
-            Ok(s) => s,
+            Ok(s) => RobotState {
+                received_mono_ns: mono_ns_at(t_recv),
+                ..s
+            },
             Err(e) => {
                 let mut core = inner.core();
                 core.trip(Fault::Connection(e.to_string()));
