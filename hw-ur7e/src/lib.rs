@@ -10,8 +10,10 @@
 //! register contract.
 //!
 //! This crate must never move the arm with anything but a `safety_qp::VerifiedCommand`: the
-//! driver's only motion API takes one, and the driver's own motions are limited to stopping and
-//! backing off along the probe axis.
+//! driver's only motion API ([`Driver::command`]) takes one. The driver's own motions are limited
+//! to stopping (mode HOLD: after [`Driver::stop`], any fault, or a missed command deadline) and
+//! the force reflex's short, slow back-off along the probe axis away from the patient; the
+//! [`driver`] module documents why each is safe without the verifier.
 
 pub mod contract;
 pub mod dashboard;
