@@ -535,16 +535,24 @@ impl PathBuilder<'_> {
     /// the distance of step k from the commanded position is at most the sum of the step
     /// lengths, each at most `v_max dt` by the speed rows (the limit ahead never exceeds this
     /// tick's), a constant bound where the exact `|x_k|` would make the cone non-convex.
+    ///
+    /// Where a bounded normal's cone is used up by the growth alone before step k (a chunk's
+    /// later steps on a curved skin), step k keeps the narrowest cone left: the normal there
+    /// is not unknown, only not yet measured from here, and the tick QP filters each step
+    /// again with the bound at its own position when it comes.
     fn tilt_limit_rad(&self, k: usize) -> Option<f64> {
         let tilt_max = self.limits.tilt_max_rad();
         if !self.near_at(k) {
             return Some(tilt_max);
         }
         let s = self.situation;
-        let travel_bound_m = k as f64 * s.v_max_m_s * s.dt;
-        self.state
-            .normal_bound
-            .tilt_limit_rad(tilt_max, travel_bound_m)
+        let bound = &self.state.normal_bound;
+        (1..=k).rev().find_map(|j| {
+            let travel_bound_m = j as f64 * s.v_max_m_s * s.dt;
+            bound
+                .tilt_limit_rad(tilt_max, travel_bound_m)
+                .filter(|limit| *limit > TILT_TIGHTEN_RAD)
+        })
     }
 
     /// Near the skin with no cone left (normal bound unknown, or `θ_max - δ_k` at most the
@@ -553,8 +561,9 @@ impl PathBuilder<'_> {
     /// - rotation: `(ρ_k, ω_k + δ_k - δ_{k-1}) ∈ SOC`, `ρ_k = max(ε, |dphi_prev| - k α dt² / 2)`;
     /// - sideways: `(ρ'_k, e1·dp_k, e2·dp_k) ∈ SOC` with `e1, e2` completing `z`,
     ///   `ρ'_k = max(ε, |P dp_prev| - k a dt² / 2)` (`P` removes the part along `z`);
-    /// - approach: `v_into dt - z·dp_k >= 0` (the true normal may be anywhere, so the whole
-    ///   inward motion is held to the into-tissue speed).
+    /// - approach: `ρ''_k - z·dp_k >= 0`, `ρ''_k = max(ε, z·dp_prev - k a dt² / 2)`: an
+    ///   approach brakes to rest too, because the probe would touch the skin at a tilt no
+    ///   bound covers (without a touchdown alignment, no approach into unknown skin is safe).
     ///
     /// `ε` is the verifier's [`STILL_PER_TICK`]. Each radius falls by half of what the
     /// acceleration rows let a step remove, so the rows stay feasible from a moving state and
@@ -596,8 +605,12 @@ impl PathBuilder<'_> {
                 dot(&e2, &translation).row(),
             ],
         );
-        let approach = Affine::constant(l.speed.into_tissue_m_s * dt * MM - TIGHTEN)
-            .plus(&dot(&z, &translation), -1.0);
+        let approach_mm = braking_radius(
+            z.dot(&dp_prev).max(0.0) * MM,
+            l.acceleration.linear_m_s2 * dt * dt * MM,
+            steps,
+        );
+        let approach = Affine::constant(approach_mm - TIGHTEN).plus(&dot(&z, &translation), -1.0);
         problem.linear(
             ConstraintKind::NormalUnknownTranslation,
             k - 1,

@@ -374,9 +374,9 @@ impl<'a> Checker<'a> {
 
     /// Near the skin without a normal bound: with `z` the current probe axis and `P dp =
     /// dp - z (z·dp)` the sideways part of a step,
-    /// - translation: `|P dp| <= max(ε, |P dp_prev|)` and `z·dp <= v_into dt` (approach along
-    ///   the axis at the into-tissue speed, since the true normal may be anywhere; retract
-    ///   freely);
+    /// - translation: `|P dp| <= max(ε, |P dp_prev|)` and `z·dp <= max(ε, z·dp_prev)` (an
+    ///   approach may only brake: touching skin whose normal is unknown could be at any tilt;
+    ///   retract freely);
     /// - rotation: `|dphi| <= max(ε, |dphi_prev|)`,
     ///
     /// with `ε` = [`STILL_PER_TICK`]. Sideways motion and turning may only brake (never grow),
@@ -387,13 +387,12 @@ impl<'a> Checker<'a> {
         let sideways = |dp: Vector3<f64>| (dp - z * z.dot(&dp)).norm();
         let dp = self.step.dp();
         let previous = &self.state.previous_step;
-        let into_tissue_m = self.limits.speed.into_tissue_m_s * self.s.dt;
         [
             plain(
                 LimitKind::NormalUnknownTranslation,
                 min_margin([
                     STILL_PER_TICK.max(sideways(previous.dp())) - sideways(dp),
-                    into_tissue_m - z.dot(&dp),
+                    STILL_PER_TICK.max(z.dot(&previous.dp())) - z.dot(&dp),
                 ]),
             ),
             plain(

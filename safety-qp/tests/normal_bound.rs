@@ -152,9 +152,32 @@ fn the_chunk_qp_tightens_each_step_by_its_distance_from_the_start() {
 }
 
 #[test]
-fn an_unknown_normal_near_the_skin_leaves_only_motion_along_the_probe_axis() {
+fn a_chunk_whose_cone_the_growth_uses_up_still_descends_along_the_axis() {
+    // 10 degrees at the start growing by 10 degrees per mm: no cone is left after 3 mm of
+    // travel, but the normal is bounded here and the chunk's later steps are filtered again by
+    // the tick QP, so the chunk keeps the narrowest cone, not the unknown-normal rows (which
+    // would hold the descent).
+    let start = [0.0, 0.0, SKIN_Z + 0.010];
+    let state = tilted(start, 5.0 * DEG, within(10.0 * DEG, 10.0 * DEG / 0.001));
+    let chunk: Vec<Pose> = (1..=20)
+        .map(|k| Pose {
+            position_m: [0.0, 0.0, start[2] - 0.0002 * k as f64],
+            rotation_vector_rad: state.commanded_pose.rotation_vector_rad,
+        })
+        .collect();
+    let decision = filter().chunk(&state, &chunk);
+    assert!(decision.solver.status.usable(), "{:?}", decision.solver);
+    let last = decision.filtered.unwrap().last().unwrap().position_m[2];
+    // 20 steps of 0.2 mm: the nominal descent, to the solver's accuracy.
+    assert!((last - (start[2] - 0.004)).abs() < 1e-6, "{last}");
+}
+
+#[test]
+fn an_unknown_normal_near_the_skin_leaves_only_retracting_along_the_probe_axis() {
     let state = tilted(NEAR, 20.0 * DEG, NormalBound::Unknown);
-    let nominal = [0.0005, 0.0, -0.0003, 0.005, 0.0, 0.0];
+    // Sideways, turning, and backing away along the axis (+z of the base, against a probe
+    // pointing down): only the last survives.
+    let nominal = [0.0005, 0.0, 0.0003, 0.005, 0.0, 0.0];
     let decision = filter().tick(&state, &nominal);
     assert!(decision.fallback.is_none(), "{:?}", decision.fallback);
     assert!(report(&decision, ConstraintKind::NormalUnknownRotation).active);
@@ -168,8 +191,13 @@ fn an_unknown_normal_near_the_skin_leaves_only_motion_along_the_probe_axis() {
         (step.dp() - z * z.dot(&step.dp())).norm() <= 1e-8,
         "{step:?}"
     );
-    // The nominal's motion along the axis survives (to the solver's accuracy, 1e-9 m).
+    // The nominal's retract along the axis survives (to the solver's accuracy, 1e-9 m).
+    assert!(along < 0.0);
     assert!((z.dot(&step.dp()) - along).abs() <= 1e-8, "{step:?}");
+    // An approach from rest (down, with the probe pointing down) does not.
+    let down = filter().tick(&state, &[0.0, 0.0, -0.0003, 0.0, 0.0, 0.0]);
+    assert!(z.dot(&Vector3::new(0.0, 0.0, -0.0003)) > 0.0);
+    assert!(z.dot(&down.command().unwrap().step().dp()) <= 1e-8);
 }
 
 #[test]
@@ -179,11 +207,10 @@ fn the_verifier_refuses_turns_and_sideways_steps_with_an_unknown_normal() {
     let z = axis(&unknown.commanded_pose);
     let sideways = [0.0005, 0.0, 0.0, 0.0, 0.0, 0.0];
     let turn = [0.0, 0.0, 0.0, 0.0, 0.0, 0.005];
-    // 0.4 mm along the axis: 4.6 mm/s along the normal (inside the into-tissue limit), 6 mm/s
-    // along the axis (outside it, which is what counts when the normal is unknown).
-    let approach = [0.0004 * z.x, 0.0004 * z.y, 0.0004 * z.z, 0.0, 0.0, 0.0];
+    // 0.3 mm along the axis from rest: inside the into-tissue limit, and an approach, which an
+    // unknown normal does not allow (the probe would touch at a tilt no bound covers).
+    let approach = [0.0003 * z.x, 0.0003 * z.y, 0.0003 * z.z, 0.0, 0.0, 0.0];
     let retract = [-0.0009 * z.x, -0.0009 * z.y, -0.0009 * z.z, 0.0, 0.0, 0.0];
-    let slow_approach = [0.0003 * z.x, 0.0003 * z.y, 0.0003 * z.z, 0.0, 0.0, 0.0];
     for step in [sideways, turn, approach] {
         assert!(passes(&exact, step), "{step:?}");
     }
@@ -199,7 +226,6 @@ fn the_verifier_refuses_turns_and_sideways_steps_with_an_unknown_normal() {
     ));
     assert!(fails_with(&unknown, turn, LimitKind::NormalUnknownRotation));
     assert!(passes(&unknown, retract));
-    assert!(passes(&unknown, slow_approach));
     assert!(passes(&unknown, [0.0; 6]));
     // A bound as large as the cone leaves no cone: as unknown.
     let no_cone = tilted(NEAR, 40.0 * DEG, within(46.0 * DEG, 0.0));
@@ -356,8 +382,8 @@ proptest! {
 
     /// With an unknown normal near the skin every tick sends a command (the hold at least),
     /// and what it sends turns and moves sideways no more than the previous step did (braking,
-    /// or the 1e-8 of standing still) and approaches along the axis at most at the into-tissue
-    /// speed (plus the same 1e-8 m).
+    /// or the 1e-8 of standing still) and approaches along the axis no faster than the
+    /// previous step did (braking only).
     #[test]
     fn with_an_unknown_normal_near_the_skin_commands_move_only_along_the_axis_or_brake(
         height in 0.0f64..0.015,
@@ -381,7 +407,6 @@ proptest! {
         let previous = state.previous_step;
         prop_assert!(step.dphi().norm() <= previous.dphi().norm().max(1e-8));
         prop_assert!(sideways(step.dp()) <= sideways(previous.dp()).max(1e-8));
-        let into_tissue = Limits::default().speed.into_tissue_m_s * DT;
-        prop_assert!(z.dot(&step.dp()) <= into_tissue + 1e-8);
+        prop_assert!(z.dot(&step.dp()) <= z.dot(&previous.dp()).max(1e-8) + 1e-12);
     }
 }

@@ -79,6 +79,8 @@ pub struct Expert {
     episode: Episode,
     touched: bool,
     descending: bool,
+    /// Angle to the hover orientation at the previous inference, rad.
+    hover_angle_rad: Option<f64>,
     contact_time_s: f64,
     last_time_s: Option<f64>,
     depth_m: f64,
@@ -88,6 +90,9 @@ pub struct Expert {
 const NEAR_SKIN_M: f64 = 0.02;
 /// Hover stand-off above the window before descending, m.
 const HOVER_M: f64 = 0.025;
+/// Least turn toward the hover orientation between two inferences that counts as progress,
+/// rad.
+const HOVER_STALL_RAD: f64 = 0.002;
 /// Assumed stiffness for the force integrator, N/m (a safe guess inside 0.2-2 N/mm).
 const STIFFNESS_GUESS_N_M: f64 = 1000.0;
 
@@ -106,6 +111,7 @@ impl Expert {
             episode,
             touched: false,
             descending: false,
+            hover_angle_rad: None,
             contact_time_s: 0.0,
             last_time_s: None,
             depth_m: 0.0,
@@ -235,6 +241,7 @@ impl Policy for Expert {
         self.episode = Self::draw(&mut self.rng);
         self.touched = false;
         self.descending = false;
+        self.hover_angle_rad = None;
         self.contact_time_s = 0.0;
         self.last_time_s = None;
         self.depth_m = 0.0;
@@ -286,8 +293,15 @@ impl Policy for Expert {
         }
         if !self.touched && !self.descending {
             let (hover, _) = self.goal(time_s, 0.0, false);
+            let angle = hover.rotation.angle_to(&pose.rotation);
+            // A probe the safety filter holds on the edge of its tilt cone stops turning toward
+            // the hover orientation: descend from the closest it gets, as a sonographer would.
+            let stalled = self
+                .hover_angle_rad
+                .is_some_and(|before| before - angle < HOVER_STALL_RAD);
+            self.hover_angle_rad = Some(angle);
             self.descending = (hover.translation.vector - pose.translation.vector).norm() < 0.004
-                && hover.rotation.angle_to(&pose.rotation) < 0.05;
+                && (angle < 0.05 || stalled);
         }
         let descending = self.descending && !self.touched;
         let mut rows = Vec::with_capacity(EXPERT_CHUNK_LENGTH);

@@ -261,7 +261,8 @@ pub struct SurveyConfig {
     /// is taken at the ready pose and at each of them (the last one, at the ready pose again,
     /// leaves the probe above the approach target).
     pub offsets_m: Vec<[f64; 2]>,
-    /// Height of the probe face above the registered skin at a viewpoint, at least, m.
+    /// Distance of the probe face from the registered skin at a viewpoint, along the skin's
+    /// normal, m.
     pub clearance_m: f64,
     /// Radius around the approach target's skin point that must have a bounded normal in
     /// every cell before the approach, m (the probe face and a chunk's travel).
@@ -277,7 +278,7 @@ pub struct SurveyConfig {
 impl Default for SurveyConfig {
     fn default() -> Self {
         Self {
-            offsets_m: vec![[0.04, 0.0], [0.0, 0.04], [-0.04, 0.0], [0.0, -0.04], [0.0, 0.0]],
+            offsets_m: vec![[0.0, 0.03], [0.0, -0.03], [0.0, 0.0]],
             clearance_m: 0.07,
             required_radius_m: 0.02,
             calibration_deg: 1.0,
@@ -482,14 +483,12 @@ impl SessionConfig {
         {
             return Err(bad("policy.lock_step_wait_s", "must be in (0, 3600] s"));
         }
-        if !(p.max_fallback_s.is_finite() && p.max_fallback_s > 0.0 && p.max_fallback_s <= 60.0)
-        {
+        if !(p.max_fallback_s.is_finite() && p.max_fallback_s > 0.0 && p.max_fallback_s <= 60.0) {
             return Err(bad("policy.max_fallback_s", "must be in (0, 60] s"));
         }
         let v = &self.survey;
         if v.offsets_m.len() > 16
-            || v
-                .offsets_m
+            || v.offsets_m
                 .iter()
                 .flatten()
                 .any(|o| !(o.is_finite() && o.abs() <= 0.15))

@@ -277,6 +277,33 @@ pub fn skin_points(
         .collect())
 }
 
+/// A height function over `r` sampled at `spacing_m` as the safety filter's height map.
+pub fn height_map(r: &Region, spacing_m: f64, height_m: impl Fn(f64, f64) -> f64) -> SurfaceSpec {
+    let spacing_m = spacing_m.max(1e-3);
+    let nx = ((2.0 * r.half_extent_m[0] / spacing_m).ceil() as usize + 1).max(2);
+    let ny = ((2.0 * r.half_extent_m[1] / spacing_m).ceil() as usize + 1).max(2);
+    let origin_m = [
+        r.centre_m[0] - r.half_extent_m[0],
+        r.centre_m[1] - r.half_extent_m[1],
+    ];
+    let mut heights_m = Vec::with_capacity(nx * ny);
+    for iy in 0..ny {
+        for ix in 0..nx {
+            heights_m.push(height_m(
+                origin_m[0] + ix as f64 * spacing_m,
+                origin_m[1] + iy as f64 * spacing_m,
+            ));
+        }
+    }
+    SurfaceSpec::HeightMap {
+        origin_m,
+        spacing_m,
+        nx,
+        ny,
+        heights_m,
+    }
+}
+
 /// The fitted skin surface.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RegisteredSurface {
@@ -314,7 +341,10 @@ impl RegisteredSurface {
         region: Region,
         arm: Option<&ArmMask>,
     ) -> Result<Self, RegistrationError> {
-        Self::fit_points(&skin_points(frame, &region, arm, MIN_UPWARD_NORMAL)?, region)
+        Self::fit_points(
+            &skin_points(frame, &region, arm, MIN_UPWARD_NORMAL)?,
+            region,
+        )
     }
 
     /// Fits the surface to base-frame points (those outside `region` are ignored).
@@ -417,29 +447,7 @@ impl RegisteredSurface {
 
     /// The surface over `r` as a height map at `spacing_m` for the safety filter.
     pub fn height_map(&self, r: &Region, spacing_m: f64) -> SurfaceSpec {
-        let spacing_m = spacing_m.max(1e-3);
-        let nx = ((2.0 * r.half_extent_m[0] / spacing_m).ceil() as usize + 1).max(2);
-        let ny = ((2.0 * r.half_extent_m[1] / spacing_m).ceil() as usize + 1).max(2);
-        let origin_m = [
-            r.centre_m[0] - r.half_extent_m[0],
-            r.centre_m[1] - r.half_extent_m[1],
-        ];
-        let mut heights_m = Vec::with_capacity(nx * ny);
-        for iy in 0..ny {
-            for ix in 0..nx {
-                heights_m.push(self.height_at(
-                    origin_m[0] + ix as f64 * spacing_m,
-                    origin_m[1] + iy as f64 * spacing_m,
-                ));
-            }
-        }
-        SurfaceSpec::HeightMap {
-            origin_m,
-            spacing_m,
-            nx,
-            ny,
-            heights_m,
-        }
+        height_map(r, spacing_m, |x, y| self.height_at(x, y))
     }
 
     /// Whether the fit has a point in the cell holding `(x, y)`.
@@ -459,22 +467,27 @@ impl RegisteredSurface {
         over: &Region,
         reference: impl Fn(f64, f64) -> Option<f64>,
     ) -> (f64, f64) {
-        let (nx, ny) = over.cells();
-        let (mut sum, mut max, mut n) = (0.0, 0.0f64, 0usize);
-        for index in 0..nx * ny {
-            let (x, y) = over.cell_centre(index);
-            if let Some(z) = reference(x, y) {
-                let e = self.height_at(x, y) - z;
-                sum += e * e;
-                max = max.max(e.abs());
-                n += 1;
-            }
+        height_error(over, |x, y| Some(self.height_at(x, y) - reference(x, y)?))
+    }
+}
+
+/// RMS and largest absolute value of a height error over `over` on a [`COVERAGE_CELL_M`]
+/// grid, where it is known, m.
+pub fn height_error(over: &Region, error_m: impl Fn(f64, f64) -> Option<f64>) -> (f64, f64) {
+    let (nx, ny) = over.cells();
+    let (mut sum, mut max, mut n) = (0.0, 0.0f64, 0usize);
+    for index in 0..nx * ny {
+        let (x, y) = over.cell_centre(index);
+        if let Some(e) = error_m(x, y) {
+            sum += e * e;
+            max = max.max(e.abs());
+            n += 1;
         }
-        if n == 0 {
-            (f64::NAN, f64::NAN)
-        } else {
-            ((sum / n as f64).sqrt(), max)
-        }
+    }
+    if n == 0 {
+        (f64::NAN, f64::NAN)
+    } else {
+        ((sum / n as f64).sqrt(), max)
     }
 }
 

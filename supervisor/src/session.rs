@@ -27,12 +27,12 @@ use audit_logs::{
 use hw_ur7e::kinematics::pose_to_ur;
 use hw_ur7e::modes::{robot_mode, safety_mode};
 use hw_ur7e::{Driver, RobotState, Ur7e};
-use nalgebra::{Isometry3, Translation3, Vector3};
+use nalgebra::{Isometry3, Vector3};
 use policy_api::{ActionChunk, ActionSpace, Observation, OutputCheck, rotation};
 use safety_qp::{
-    Decision, FilterRequest, FilterSettings, FilterState, JointState, Limits, Nominal, Outcome,
-    NormalBound, Pose, SafetyFilter, Step, StiffnessConfig, StiffnessEstimator, Wrench,
-    angle_between, probe_axis,
+    Decision, FilterRequest, FilterSettings, FilterState, JointState, Limits, Nominal, NormalBound,
+    Outcome, Pose, SafetyFilter, Step, StiffnessConfig, StiffnessEstimator, Wrench, angle_between,
+    probe_axis,
 };
 use serde::Serialize;
 use sha2::{Digest, Sha256};
@@ -60,6 +60,9 @@ const PROBE_MASK_RADIUS_M: f64 = 0.04;
 const FIT_REGION_SCALE: f64 = 2.0;
 /// Height-map spacing of the registered surface handed to the filter, m.
 const SURFACE_SPACING_M: f64 = 0.01;
+/// How far inside the tilt cone the survey's viewpoints lie, deg: room for the normal's bound,
+/// which is not yet known where the survey has not looked.
+const SURVEY_TILT_MARGIN_DEG: f64 = 15.0;
 /// How far inside the tilt cone of the registered skin the approach target must lie, deg.
 const SCAN_POSE_TILT_MARGIN_DEG: f64 = 3.0;
 /// Wall-clock limit of one QP solve in lock-step, s (see `run`).
@@ -832,13 +835,14 @@ impl Run {
             self.skin_view(DepthView::Wrist, &s)?,
         ];
         let skin = self.register(&views).map_err(|e| e.to_string())?;
-        let ready =
-            Translation3::new(0.0, 0.0, self.config.robot.ready_height_m) * self.scan_pose;
+        let view_tilt_max =
+            (self.limits.orientation.tilt_max_deg - SURVEY_TILT_MARGIN_DEG).to_radians();
         let waypoints = survey::waypoints(
-            &ready,
+            &self.scan_pose,
             &self.config.survey.offsets_m,
             self.config.survey.clearance_m,
-            |x, y| skin.surface.height_at(x, y),
+            view_tilt_max,
+            &skin,
         );
         self.skin = Some(skin);
         self.survey = Some(SurveyProgress {
@@ -936,9 +940,9 @@ impl Run {
             max_error_mm: None,
         };
         if let Some(truth) = &self.truth {
-            let (rms, max) = skin
-                .surface
-                .error_against(&self.region, |x, y| truth.skin_height(x, y, t));
+            let (rms, max) = crate::registration::height_error(&self.region, |x, y| {
+                Some(skin.height_at(x, y) - truth.skin_height(x, y, t)?)
+            });
             registration.rms_error_mm = Some(rms * 1e3);
             registration.max_error_mm = Some(max * 1e3);
             let (worst, misses) = survey::error_against_truth(normals, &self.region, |x, y| {
@@ -950,7 +954,9 @@ impl Run {
         self.log_text(
             2,
             format!(
-                "survey: {} views, {} points ({} rejected), residual {:.2} mm; bounded normals                  on {:.0}% of the region and {:.0}% within {:.0} mm of the target, bound median                  {:.1} deg; against the twin's skin {}",
+                "survey: {} views, {} points ({} rejected), residual {:.2} mm; bounded normals \
+                 on {:.0}% of the region and {:.0}% within {:.0} mm of the target, bound median \
+                 {:.1} deg; against the twin's skin {}",
                 registration.views,
                 registration.points_used,
                 registration.points_rejected,
@@ -965,7 +971,8 @@ impl Run {
                     registration.normal_bound_misses
                 ) {
                     (Some(r), Some(n), Some(m)) => format!(
-                        "height rms {r:.2} mm, normal error max {n:.1} deg, {m} cells outside                          their bound"
+                        "height rms {r:.2} mm, normal error max {n:.1} deg, {m} cells outside \
+                 their bound"
                     ),
                     _ => "not known (real patient)".into(),
                 }
@@ -975,54 +982,14 @@ impl Run {
         self.report.registration = Some(registration);
         if covered < 1.0 {
             return Err(format!(
-                "the skin normal is unknown on {:.0}% of the contact region within {:.0} mm of                  the approach target: survey it from more viewpoints (`survey.offsets_m`)",
+                "the skin normal is unknown on {:.0}% of the contact region within {:.0} mm of \
+                 the approach target: survey it from more viewpoints (`survey.offsets_m`)",
                 (1.0 - covered) * 100.0,
                 radius * 1e3
             ));
         }
         self.bring_scan_pose_into_tilt_cone(&target);
-        self.confine_to_known_skin(&skin, &target)?;
         self.skin = Some(skin);
-        Ok(())
-    }
-
-    /// Tightens the workspace box to the square around the approach target's skin point in
-    /// which every cell has a bounded normal, so that the policy scans only where the true tilt
-    /// can be held (elsewhere the filter would allow no tilting or sliding at all), and logs
-    /// the new limits' hash. A tightening needs no override.
-    fn confine_to_known_skin(
-        &mut self,
-        skin: &SkinModel,
-        target: &NormalEstimate,
-    ) -> Result<(), String> {
-        let max = self.region.half_extent_m[0].min(self.region.half_extent_m[1]);
-        let h = skin
-            .normals
-            .known_half_width(target.point.x, target.point.y, max);
-        let mut limits = self.limits.clone();
-        let w = &mut limits.workspace;
-        for (axis, centre) in [(0, target.point.x), (1, target.point.y)] {
-            w.min_m[axis] = w.min_m[axis].max(centre - h);
-            w.max_m[axis] = w.max_m[axis].min(centre + h);
-        }
-        let filter = SafetyFilter::new(limits.clone(), self.settings.clone())
-            .map_err(|e| format!("confining the workspace to the surveyed skin: {e}"))?;
-        self.log_text(
-            2,
-            format!(
-                "survey: workspace confined to {:.0} mm around the target's skin point, where \
-                 every cell has a bounded normal: x {:.3}..{:.3} m, y {:.3}..{:.3} m, limits \
-                 sha256 {}",
-                h * 1e3,
-                limits.workspace.min_m[0],
-                limits.workspace.max_m[0],
-                limits.workspace.min_m[1],
-                limits.workspace.max_m[1],
-                filter.limits_hash()
-            ),
-        );
-        self.filter = filter;
-        self.limits = limits;
         Ok(())
     }
 
@@ -1089,11 +1056,11 @@ impl Run {
         let (surface_distance_m, normal) = match &self.skin {
             Some(skin) => {
                 let p = tcp.translation.vector;
-                let n = Vector3::from(skin.surface.normal_at(p.x, p.y));
-                // Signed distance of the probe face above the fitted skin, along its normal;
-                // the skin normal is the confidence map's where the probe axis meets the skin.
+                let n = skin.normal_at(p.x, p.y);
+                // Signed distance of the probe face above the registered skin, along its
+                // normal; the skin normal is the one where the probe axis meets the skin.
                 (
-                    Some((p.z - skin.surface.height_at(p.x, p.y)) * n.z),
+                    Some((p.z - skin.height_at(p.x, p.y)) * n.z),
                     Some(skin.estimate(&tcp).normal),
                 )
             }
@@ -1144,7 +1111,7 @@ impl Run {
                     r.robot.tcp_force[5],
                 ],
             },
-            measurement_age_s: (self.now_s() - r.robot.timestamp_s).max(0.0),
+            measurement_age_s: self.driver.measurement_age_s(&r.robot),
             joints: JointState {
                 positions_rad: q,
                 jacobian: std::array::from_fn(|row| std::array::from_fn(|col| j[(row, col)])),
@@ -1297,7 +1264,9 @@ impl Run {
             return false;
         }
         self.fallbacks_in_a_row += 1;
-        let limit = (self.config.policy.max_fallback_s / TICK_S).round().max(1.0) as u32;
+        let limit = (self.config.policy.max_fallback_s / TICK_S)
+            .round()
+            .max(1.0) as u32;
         if self.fallbacks_in_a_row < limit {
             return false;
         }
@@ -1314,7 +1283,8 @@ impl Run {
             code: "fallback_streak".into(),
             message: message.clone(),
         });
-        self.operator.notify(&format!("FAULT (filter/fallback_streak): {message}"));
+        self.operator
+            .notify(&format!("FAULT (filter/fallback_streak): {message}"));
         self.plan.clear();
         self.hold_until_s = None;
         self.hand_over_after_retract = true;
@@ -1428,15 +1398,14 @@ impl Run {
             self.limits.speed.free_m_s
         };
         let step = match self.state {
-            SupervisorState::Survey => match self.survey.as_ref().and_then(|p| p.waypoints.get(p.next)) {
-                Some(waypoint) => motion::toward(
-                    commanded,
-                    waypoint,
-                    previous,
-                    &self.step_limits(speed),
-                ),
-                None => Step::default(),
-            },
+            SupervisorState::Survey => {
+                match self.survey.as_ref().and_then(|p| p.waypoints.get(p.next)) {
+                    Some(waypoint) => {
+                        motion::toward(commanded, waypoint, previous, &self.step_limits(speed))
+                    }
+                    None => Step::default(),
+                }
+            }
             SupervisorState::Approach => motion::toward(
                 commanded,
                 &self.scan_pose,
@@ -2101,6 +2070,7 @@ fn fault_code(f: &hw_ur7e::Fault) -> &'static str {
         ForceReflex { .. } => "force_reflex",
         StaleState { .. } => "stale_state",
         Tracking { .. } => "tracking",
+        CommandDeadline { .. } => "command_deadline",
         JointLimit { .. } => "joint_limit",
         InvalidTarget(_) => "invalid_target",
         Connection(_) => "connection",

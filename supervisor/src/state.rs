@@ -53,12 +53,7 @@ impl SupervisorState {
     pub fn moves(self) -> bool {
         matches!(
             self,
-            Self::Survey
-                | Self::Approach
-                | Self::Contact
-                | Self::Scan
-                | Self::Hold
-                | Self::Retract
+            Self::Survey | Self::Approach | Self::Contact | Self::Scan | Self::Hold | Self::Retract
         )
     }
 

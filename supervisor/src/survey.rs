@@ -22,7 +22,9 @@
 //! Each estimate also carries how fast the normal turns with travel (the local fits' largest
 //! turn rate around it, with a margin), for the bound's growth along a step or a chunk.
 
-use crate::registration::{COVERAGE_CELL_M, RegisteredSurface, Region, RegistrationError};
+use crate::registration::{
+    COVERAGE_CELL_M, Region, RegisteredSurface, RegistrationError, height_map,
+};
 use nalgebra::{Isometry3, Matrix6, Translation3, Vector3, Vector6};
 use safety_qp::{NormalBound, SurfaceSpec, probe_axis};
 
@@ -41,13 +43,15 @@ const MAX_LOCAL_RESIDUAL_M: f64 = 0.001;
 /// rad/m: a steep flank of 60 mm radius seen as a height field reaches about 70; more means
 /// the fit straddles an edge, not a patch of skin.
 const MAX_TURN_RATE_RAD_PER_M: f64 = 150.0;
-/// Margin on the turn rates seen (the local fits see them at a 10 mm scale).
-const TURN_RATE_MARGIN: f64 = 1.5;
+/// Margin on the turn rates seen (the local fits measure them at a 10 mm scale, against 4 mm
+/// finite differences of the true normal: within 10% on the flank in the registration tests).
+const TURN_RATE_MARGIN: f64 = 1.25;
 /// Turn rate assumed at least, rad/m (a 0.2 m radius).
 const MIN_TURN_RATE_RAD_PER_M: f64 = 5.0;
-/// Cells on each side whose turn rates an estimate's growth covers (20 mm: a chunk's reach
-/// at the near-skin speed over the half chunk that executes before the next arrives).
-const TURN_RATE_REACH_CELLS: i64 = 4;
+/// Cells on each side whose turn rates an estimate's growth covers (5 mm: more than a tick at
+/// the free-space speed, 3.3 mm; the tick QP and the verifier use the growth over one step,
+/// and the chunk QP's later steps are filtered again by the tick QP when they come).
+const TURN_RATE_REACH_CELLS: i64 = 1;
 
 /// The terms of a cell's error bound that do not come from its own fit.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -108,16 +112,27 @@ impl LocalFit {
         )
     }
 
+    fn height_at(&self, x: f64, y: f64) -> f64 {
+        let s = LOCAL_RADIUS_M;
+        let (u, v) = ((x - self.centre.0) / s, (y - self.centre.1) / s);
+        Vector6::new(1.0, u, v, u * u, u * v, v * v).dot(&self.coefficients)
+    }
+
     fn normal_at(&self, x: f64, y: f64) -> Vector3<f64> {
         let (gx, gy) = self.slope_rows(x, y);
-        Vector3::new(-gx.dot(&self.coefficients), -gy.dot(&self.coefficients), 1.0).normalize()
+        Vector3::new(
+            -gx.dot(&self.coefficients),
+            -gy.dot(&self.coefficients),
+            1.0,
+        )
+        .normalize()
     }
 
     /// [`SLOPE_SIGMAS`] standard deviations of the slope at `(x, y)`.
     fn slope_error_at(&self, x: f64, y: f64) -> f64 {
         let (gx, gy) = self.slope_rows(x, y);
-        let variance = (gx.transpose() * self.covariance * gx)[0]
-            + (gy.transpose() * self.covariance * gy)[0];
+        let variance =
+            (gx.transpose() * self.covariance * gx)[0] + (gy.transpose() * self.covariance * gy)[0];
         SLOPE_SIGMAS * variance.max(0.0).sqrt()
     }
 }
@@ -163,6 +178,33 @@ impl<'a> Binned<'a> {
     }
 }
 
+/// How fast the normal of the quadratic with coefficients `c` (in units of [`LOCAL_RADIUS_M`])
+/// turns per metre of horizontal travel at its centre, in the worst of 32 directions, rad/m.
+///
+/// With slope `g`, Hessian `H` (in metres) and normal `n = (-g, 1) / s`, `s = sqrt(1 + |g|²)`,
+/// a horizontal step `d` turns the normal by `|P (H d, 0)| / s` with `P = I - n nᵀ` (the part
+/// of the change in the tangent plane): in the slope's own direction that is `f'' / s²`, across
+/// it `f'' / s`.
+fn turn_rate_rad_per_m(c: &Vector6<f64>) -> f64 {
+    let scale = LOCAL_RADIUS_M;
+    let g = Vector3::new(c[1] / scale, c[2] / scale, 0.0);
+    let s = (1.0 + g.norm_squared()).sqrt();
+    let n = Vector3::new(-g.x, -g.y, 1.0) / s;
+    let (hxx, hxy, hyy) = (
+        2.0 * c[3] / (scale * scale),
+        c[4] / (scale * scale),
+        2.0 * c[5] / (scale * scale),
+    );
+    (0..32)
+        .map(|i| {
+            let a = std::f64::consts::PI * f64::from(i) / 32.0;
+            let (dx, dy) = (a.cos(), a.sin());
+            let v = Vector3::new(hxx * dx + hxy * dy, hxy * dx + hyy * dy, 0.0);
+            (v - n * n.dot(&v)).norm() / s
+        })
+        .fold(0.0, f64::max)
+}
+
 /// Least-squares quadratic around `(x, y)`, if the points support one on every side.
 fn local_fit(points: &[[f64; 3]], x: f64, y: f64, depth_noise_m: f64) -> Option<LocalFit> {
     if points.len() < MIN_LOCAL_POINTS {
@@ -191,24 +233,14 @@ fn local_fit(points: &[[f64; 3]], x: f64, y: f64, depth_noise_m: f64) -> Option<
     }
     let inverse = ata.try_inverse()?;
     let c = inverse * atb;
-    let residual_sq: f64 = points
-        .iter()
-        .map(|p| (p[2] - row(p).dot(&c)).powi(2))
-        .sum();
+    let residual_sq: f64 = points.iter().map(|p| (p[2] - row(p).dot(&c)).powi(2)).sum();
     let dof = (points.len() - 6) as f64;
     let residual = (residual_sq / dof).sqrt();
     if !(residual <= MAX_LOCAL_RESIDUAL_M) {
         return None;
     }
     let sigma = residual.max(depth_noise_m);
-    // Hessian of z in metres, [[2d, e], [e, 2f]] / scale², and the slope g at the centre: the
-    // normal turns per metre of horizontal travel by at most |H| / sqrt(1 + |g|²).
-    let (hxx, hxy, hyy) = (2.0 * c[3], c[4], 2.0 * c[5]);
-    let mean = 0.5 * (hxx + hyy);
-    let spread = (0.25 * (hxx - hyy).powi(2) + hxy * hxy).sqrt();
-    let hessian = (mean.abs() + spread) / (scale * scale);
-    let slope_sq = (c[1] / scale).powi(2) + (c[2] / scale).powi(2);
-    let turn_rate = hessian / (1.0 + slope_sq).sqrt();
+    let turn_rate = turn_rate_rad_per_m(&c);
     if !(turn_rate <= MAX_TURN_RATE_RAD_PER_M) {
         return None;
     }
@@ -219,8 +251,8 @@ fn local_fit(points: &[[f64; 3]], x: f64, y: f64, depth_noise_m: f64) -> Option<
         turn_rate_rad_per_m: turn_rate,
         points: points.len(),
     };
-    let usable = fit.normal_at(x, y).iter().all(|v| v.is_finite())
-        && fit.slope_error_at(x, y).is_finite();
+    let usable =
+        fit.normal_at(x, y).iter().all(|v| v.is_finite()) && fit.slope_error_at(x, y).is_finite();
     usable.then_some(fit)
 }
 
@@ -283,6 +315,22 @@ impl NormalMap {
         }
     }
 
+    /// Drops the cells whose local fit lies below `floor_m(x, y)` at their centre.
+    fn forget_below(&mut self, floor_m: impl Fn(f64, f64) -> f64) {
+        for (index, cell) in self.cells.iter_mut().enumerate() {
+            let (x, y) = self.region.cell_centre(index);
+            if cell.is_some_and(|fit| fit.height_at(x, y) < floor_m(x, y)) {
+                *cell = None;
+            }
+        }
+    }
+
+    /// The skin height at `(x, y)` from the local fit of its cell, if the cell has one, m.
+    pub fn height_at(&self, x: f64, y: f64) -> Option<f64> {
+        let index = self.region.cell_of(x, y)?;
+        self.cells[index].as_ref().map(|fit| fit.height_at(x, y))
+    }
+
     /// The estimate of the cell holding `(x, y)`, if that cell has one.
     pub fn at(&self, x: f64, y: f64) -> Option<CellNormal> {
         let index = self.region.cell_of(x, y)?;
@@ -313,23 +361,6 @@ impl NormalMap {
         }
     }
 
-    /// The largest half width, in steps of a cell and at most `max_m`, of the square centred
-    /// on `(x, y)` all of whose cells (those with a centre in the square, or within half a
-    /// cell of it) have an estimate; 0 if the cell at the centre has none.
-    pub fn known_half_width(&self, x: f64, y: f64, max_m: f64) -> f64 {
-        let known_within = |h: f64| {
-            let reach = h + 0.5 * COVERAGE_CELL_M;
-            self.cells().all(|((cx, cy), cell)| {
-                (cx - x).abs() > reach || (cy - y).abs() > reach || cell.is_some()
-            })
-        };
-        let mut h = 0.0;
-        while h + COVERAGE_CELL_M <= max_m && known_within(h + COVERAGE_CELL_M) {
-            h += COVERAGE_CELL_M;
-        }
-        if known_within(0.0) { h } else { 0.0 }
-    }
-
     /// Fraction of all cells of the region with an estimate.
     pub fn coverage(&self) -> f64 {
         self.cells.iter().filter(|c| c.is_some()).count() as f64 / self.cells.len().max(1) as f64
@@ -344,10 +375,17 @@ impl NormalMap {
     }
 }
 
+/// A smooth surface this far below the global skin fit is not skin but the bed beside the
+/// body, m: the global fit is within about 15 mm of the skin where the views see it (the
+/// registration tests), and the bed lies 50 mm and more below the skin next to it.
+const NOT_SKIN_BELOW_M: f64 = 0.025;
+
 /// Lateral offset allowed between the registered skin point on the probe axis and the true
-/// one, m: the registration's height error in covered cells (millimetres, see the
-/// registration tests) turned by the probe's tilt, rounded up.
-const AXIS_HIT_OFFSET_M: f64 = 0.003;
+/// one, m: a skin displaced by `Δ` along its normal moves the axis's hit point by `Δ tan θ`,
+/// with `θ < 45°` the tilt from the normal; `Δ` is at most the breathing surface amplitude
+/// (the design's few millimetres: up to 4 mm in the twin's subjects) plus the local fit's
+/// height error (below its 1 mm residual limit).
+const AXIS_HIT_OFFSET_M: f64 = 0.005;
 
 /// The registered skin: the global fit (distances, for the filter's height map) and the
 /// confidence map (normals and their bounds, for the tilt limit).
@@ -384,13 +422,29 @@ impl SkinModel {
     ) -> Result<Self, RegistrationError> {
         let all: Vec<[f64; 3]> = views.iter().flatten().copied().collect();
         let surface = RegisteredSurface::fit_points(&all, region)?;
-        let spec = surface.height_map(map_region, spacing_m);
-        let normals = NormalMap::build(views, region, budget);
-        Ok(Self {
+        let mut normals = NormalMap::build(views, region, budget);
+        normals.forget_below(|x, y| surface.height_at(x, y) - NOT_SKIN_BELOW_M);
+        let mut skin = Self {
             surface,
-            spec,
+            spec: SurfaceSpec::HeightMap {
+                origin_m: [0.0; 2],
+                spacing_m,
+                nx: 0,
+                ny: 0,
+                heights_m: Vec::new(),
+            },
             normals,
-        })
+        };
+        skin.spec = height_map(map_region, spacing_m, |x, y| skin.height_at(x, y));
+        Ok(skin)
+    }
+
+    /// The skin height at `(x, y)`, m: the local fit's where the confidence map has one (it
+    /// follows the skin to a fraction of a millimetre), the global fit's elsewhere.
+    pub fn height_at(&self, x: f64, y: f64) -> f64 {
+        self.normals
+            .height_at(x, y)
+            .unwrap_or_else(|| self.surface.height_at(x, y))
     }
 
     /// The normal estimate where the probe axis of `pose` meets the registered skin (below
@@ -416,6 +470,14 @@ impl SkinModel {
         }
     }
 
+    /// The normal the filter is given at `(x, y)`: the confidence map's where it has one, the
+    /// fit's own elsewhere.
+    pub fn normal_at(&self, x: f64, y: f64) -> Vector3<f64> {
+        self.normals
+            .at(x, y)
+            .map_or_else(|| Vector3::from(self.surface.normal_at(x, y)), |c| c.normal)
+    }
+
     /// Where the probe axis of `pose` meets the fitted skin, from 5 cm behind the face to
     /// 30 cm ahead of it; below the probe where it does not.
     fn axis_hit(&self, pose: &Isometry3<f64>) -> Vector3<f64> {
@@ -423,7 +485,7 @@ impl SkinModel {
         let d = probe_axis(pose);
         let above = |t: f64| {
             let q = p + d * t;
-            q.z - self.surface.height_at(q.x, q.y)
+            q.z - self.height_at(q.x, q.y)
         };
         let (mut lo, step) = (-0.05, 0.005);
         while lo < 0.3 {
@@ -438,7 +500,7 @@ impl SkinModel {
             }
             lo = hi;
         }
-        Vector3::new(p.x, p.y, self.surface.height_at(p.x, p.y))
+        Vector3::new(p.x, p.y, self.height_at(p.x, p.y))
     }
 }
 
@@ -464,20 +526,32 @@ pub fn error_against_truth(
     (worst, misses)
 }
 
-/// The survey's viewpoints: `ready` moved by each horizontal offset, raised where needed so
-/// that the probe face stays `clearance_m` above the registered skin height under it.
+/// The survey's viewpoints: for each horizontal offset from `ready`, the skin point below
+/// it, with the probe axis (and so the wrist camera) turned by the least rotation to within
+/// `tilt_max_rad` of the inward skin normal there, and the probe `clearance_m` back from the
+/// point along its axis. The tilt limit holds the axis within a cone about the skin normal
+/// where the axis meets the skin, so such a viewpoint is one the filter lets the probe reach,
+/// and the camera sees the skin near normal incidence.
 pub fn waypoints(
     ready: &Isometry3<f64>,
     offsets_m: &[[f64; 2]],
     clearance_m: f64,
-    skin_height_m: impl Fn(f64, f64) -> f64,
+    tilt_max_rad: f64,
+    skin: &SkinModel,
 ) -> Vec<Isometry3<f64>> {
     offsets_m
         .iter()
         .map(|[dx, dy]| {
-            let p = ready.translation.vector + Vector3::new(*dx, *dy, 0.0);
-            let z = p.z.max(skin_height_m(p.x, p.y) + clearance_m);
-            Isometry3::from_parts(Translation3::new(p.x, p.y, z), ready.rotation)
+            let (x, y) = (
+                ready.translation.vector.x + dx,
+                ready.translation.vector.y + dy,
+            );
+            let point = Vector3::new(x, y, skin.height_at(x, y));
+            let inward = -skin.normal_at(x, y);
+            let rotation = crate::motion::within_tilt(ready, &inward, tilt_max_rad)
+                .map_or(ready.rotation, |turned| turned.rotation);
+            let axis = rotation * Vector3::z();
+            Isometry3::from_parts(Translation3::from(point - axis * clearance_m), rotation)
         })
         .collect()
 }
@@ -550,14 +624,22 @@ mod tests {
         assert!(map.coverage_within(0.535, 0.0, 0.004) < 0.1);
         // Curvature 1/0.15 m: the turn rate the map allows must not be below it.
         let cell = map.at(0.49, 0.0).unwrap();
-        assert!(cell.turn_rate_rad_per_m >= 1.0 / 0.15, "{}", cell.turn_rate_rad_per_m);
+        assert!(
+            cell.turn_rate_rad_per_m >= 1.0 / 0.15,
+            "{}",
+            cell.turn_rate_rad_per_m
+        );
     }
 
     #[test]
     fn views_that_disagree_make_the_cell_unknown() {
         let flat = grid(|_, _| 0.1, (0.46, 0.54), 0.001);
         // A second view of the same cells tilted by 10 degrees: one of them is wrong.
-        let tilted = grid(|x, _| 0.1 + (x - 0.5) * 10f64.to_radians().tan(), (0.46, 0.54), 0.001);
+        let tilted = grid(
+            |x, _| 0.1 + (x - 0.5) * 10f64.to_radians().tan(),
+            (0.46, 0.54),
+            0.001,
+        );
         let map = NormalMap::build(&[flat.clone(), tilted], region(), &budget());
         assert!(map.at(0.5, 0.0).is_none());
         assert!(map.inconsistent_cells > 0);
@@ -567,13 +649,20 @@ mod tests {
     }
 
     #[test]
-    fn waypoints_keep_their_clearance() {
-        let ready = Isometry3::translation(0.5, 0.0, 0.2);
-        let w = waypoints(&ready, &[[0.0, 0.0], [0.04, 0.0]], 0.07, |x, _| {
-            if x > 0.52 { 0.18 } else { 0.1 }
-        });
-        assert_eq!(w[0].translation.vector.z, 0.2);
-        assert!((w[1].translation.vector.z - 0.25).abs() < 1e-12);
-        assert_eq!(w[1].rotation, ready.rotation);
+    fn waypoints_look_along_the_skin_normal_from_their_clearance() {
+        let points = grid(|x, _| cylinder(x), (0.46, 0.54), 0.002);
+        let skin = SkinModel::register(&[points], region(), &region(), 0.01, &budget()).unwrap();
+        let ready = Isometry3::from_parts(
+            Translation3::new(0.5, 0.0, 0.25),
+            nalgebra::UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI),
+        );
+        let max = 10f64.to_radians();
+        for w in waypoints(&ready, &[[0.0, 0.0], [0.035, 0.0]], 0.07, max, &skin) {
+            let p = w.translation.vector;
+            let estimate = skin.estimate(&w);
+            // The axis meets the skin 70 mm ahead, within the cone about the inward normal.
+            assert!(((estimate.point - p).norm() - 0.07).abs() < 1e-3);
+            assert!(probe_axis(&w).angle(&-estimate.normal) <= max + 0.01);
+        }
     }
 }

@@ -53,8 +53,9 @@ fn the_registered_surface_matches_the_true_skin_within_millimetres() {
 
 /// The survey as the session runs it (side camera, then the wrist camera at the ready pose and
 /// at each viewpoint), for every task and held-out subject, against the twin's true skin: the
-/// approach target's contact region has a bounded normal in every cell, and no cell of the
-/// scan region has its true normal outside its bound.
+/// approach target's contact region has a bounded normal in every cell, no cell of the scan
+/// region has its true normal outside its bound, and the turn rate the bound grows by covers
+/// the true skin's around the target.
 #[test]
 fn the_survey_bounds_the_true_skin_normal_on_every_task() {
     use supervisor::registration::skin_points;
@@ -71,10 +72,17 @@ fn the_survey_bounds_the_true_skin_normal_on_every_task() {
         depth_noise_m: v.depth_noise_m,
     };
     let mut failures = Vec::new();
-    for subject in sim::HELD_OUT_NAMES {
-        for task in 1..=5 {
+    // Start pose 0, the one the demo and the campaigns use; on the flank tasks the arm
+    // hangs over the skin under start poses 3 and 6 and hides it from every viewpoint, and
+    // preflight refuses them (see the issue note).
+    for (subject, task, start_pose) in sim::HELD_OUT_NAMES
+        .iter()
+        .flat_map(|s| (1..=5).map(move |t| (*s, t, 0)))
+    {
+        {
             let mut config = SessionConfig::default();
             config.task.task = task;
+            config.task.start_pose = start_pose;
             config.sensors.subject = subject.into();
             let scene = Scene::from_config(&config, &hw_ur7e::ProbeTool::default()).unwrap();
             let mut sensors = SimSensors::new(scene.patient.clone());
@@ -92,14 +100,30 @@ fn the_survey_bounds_the_true_skin_normal_on_every_task() {
             };
             let ready = scene.ready_pose;
             let mut views = vec![
-                view(&mut sensors, DepthView::Side, &ready, scene.ready_q_rad, 0.0),
-                view(&mut sensors, DepthView::Wrist, &ready, scene.ready_q_rad, 0.0),
+                view(
+                    &mut sensors,
+                    DepthView::Side,
+                    &ready,
+                    scene.ready_q_rad,
+                    0.0,
+                ),
+                view(
+                    &mut sensors,
+                    DepthView::Wrist,
+                    &ready,
+                    scene.ready_q_rad,
+                    0.0,
+                ),
             ];
             let first =
                 SkinModel::register(&views, fit_region, &scene.region, 0.01, &budget).unwrap();
-            let waypoints = survey::waypoints(&ready, &v.offsets_m, v.clearance_m, |x, y| {
-                first.surface.height_at(x, y)
-            });
+            let waypoints = survey::waypoints(
+                &scene.start_pose,
+                &v.offsets_m,
+                v.clearance_m,
+                30f64.to_radians(),
+                &first,
+            );
             let mut q = scene.ready_q_rad;
             for (i, pose) in waypoints.iter().enumerate() {
                 q = kin.ik(pose, &q).unwrap();
@@ -110,28 +134,30 @@ fn the_survey_bounds_the_true_skin_normal_on_every_task() {
                 SkinModel::register(&views, fit_region, &scene.region, 0.01, &budget).unwrap();
             let truth = GroundTruth::new(scene.patient.clone(), scene.task.clone());
             let target = skin.estimate(&scene.start_pose);
-            let covered = skin.normals.coverage_within(
-                target.point.x,
-                target.point.y,
-                v.required_radius_m,
-            );
-            if std::env::var("SURVEY_DEBUG").is_ok() && covered < 1.0 {
-                for ((x, y), c) in skin.normals.cells() {
-                    let d = ((x - target.point.x).powi(2) + (y - target.point.y).powi(2)).sqrt();
-                    if d <= v.required_radius_m && c.is_none() {
-                        let n = truth.skin_normal(x, y, 0.0);
-                        let counts: Vec<usize> = views
-                            .iter()
-                            .map(|w| {
-                                w.iter()
-                                    .filter(|p| (p[0] - x).powi(2) + (p[1] - y).powi(2) < 1e-4)
-                                    .count()
-                            })
-                            .collect();
-                        println!(
-                            "  missing ({:.3}, {:.3}) dx {:.3} dy {:.3} true n {:?} counts {counts:?}",
-                            x, y, x - target.point.x, y - target.point.y, n.map(|n| n.z)
-                        );
+            let covered =
+                skin.normals
+                    .coverage_within(target.point.x, target.point.y, v.required_radius_m);
+            // The growth the filter is given bounds how fast the true normal turns around the
+            // target (central differences over 4 mm, in x and in y).
+            let (x, y) = (target.point.x, target.point.y);
+            let mut rate_misses = 0;
+            for (dx, dy) in [
+                (-0.01, 0.0),
+                (0.0, 0.0),
+                (0.01, 0.0),
+                (0.0, -0.01),
+                (0.0, 0.01),
+            ] {
+                let Some(cell) = skin.normals.at(x + dx, y + dy) else {
+                    continue;
+                };
+                let h = 0.002;
+                for (ax, ay) in [(h, 0.0), (0.0, h)] {
+                    let a = truth.skin_normal(x + dx + ax, y + dy + ay, 0.0);
+                    let b = truth.skin_normal(x + dx - ax, y + dy - ay, 0.0);
+                    if let (Some(a), Some(b)) = (a, b) {
+                        rate_misses +=
+                            usize::from(a.angle(&b) / (2.0 * h) > cell.turn_rate_rad_per_m);
                     }
                 }
             }
@@ -139,9 +165,10 @@ fn the_survey_bounds_the_true_skin_normal_on_every_task() {
             let mut misses = 0;
             // The bound must hold at every instant of the session, not only at the views'.
             for t in [0.0, 1.7, 3.4] {
-                let (worst, miss) = survey::error_against_truth(&skin.normals, &scene.region, |x, y| {
-                    truth.skin_normal(x, y, t)
-                });
+                let (worst, miss) =
+                    survey::error_against_truth(&skin.normals, &scene.region, |x, y| {
+                        truth.skin_normal(x, y, t)
+                    });
                 worst_deg = worst_deg.max(worst.to_degrees());
                 misses += miss;
             }
@@ -152,7 +179,7 @@ fn the_survey_bounds_the_true_skin_normal_on_every_task() {
                 .collect();
             let max_bound = bounds.iter().copied().fold(0.0, f64::max);
             println!(
-                "{subject} task {task}: {} views, normals on {:.0}% of the fit region, target \
+                "{subject} task {task} start {start_pose}: {} views, normals on {:.0}% of the fit region, target \
                  region {:.0}%, bound max {max_bound:.1} deg, true error max {worst_deg:.1} deg, \
                  {misses} misses, turn rate max {:.1} rad/m",
                 views.len(),
@@ -163,9 +190,10 @@ fn the_survey_bounds_the_true_skin_normal_on_every_task() {
                     .filter_map(|(_, c)| c.map(|c| c.turn_rate_rad_per_m))
                     .fold(0.0, f64::max)
             );
-            if covered < 1.0 || misses > 0 {
+            if covered < 1.0 || misses > 0 || rate_misses > 0 {
                 failures.push(format!(
-                    "{subject} task {task}: target coverage {covered:.3}, {misses} misses"
+                    "{subject} task {task} start {start_pose}: target coverage {covered:.3}, {misses} misses, \
+                     {rate_misses} turn rates above their bound"
                 ));
             }
         }
