@@ -205,15 +205,22 @@ fn joints_bind_at_the_limit_margin() {
 }
 
 #[test]
-fn normal_unknown_rows_bind_for_sideways_and_turning_steps_only() {
+fn normal_unknown_rows_bind_for_sideways_turning_and_approaching_steps_only() {
     let mut state = probe_at([0.0, 0.0, SKIN_Z + 0.005]);
     state.normal_bound = NormalBound::Unknown;
-    // Pointing straight down: along the axis is along -z.
+    // Pointing straight down: backing away along the axis is along +z; an approach (-z) binds
+    // like a sideways step.
     binds_and_not(
         ConstraintKind::NormalUnknownTranslation,
         &state,
         [0.0005, 0.0, 0.0, 0.0, 0.0, 0.0],
+        [0.0, 0.0, 0.0002, 0.0, 0.0, 0.0],
+    );
+    binds_and_not(
+        ConstraintKind::NormalUnknownTranslation,
+        &state,
         [0.0, 0.0, -0.0002, 0.0, 0.0, 0.0],
+        [0.0, 0.0, 0.0002, 0.0, 0.0, 0.0],
     );
     binds_and_not(
         ConstraintKind::NormalUnknownRotation,
