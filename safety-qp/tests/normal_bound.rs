@@ -57,14 +57,6 @@ fn angle(a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
     a.cross(b).norm().atan2(a.dot(b))
 }
 
-fn report(decision: &Decision, kind: ConstraintKind) -> &ConstraintReport {
-    decision
-        .constraints
-        .iter()
-        .find(|c| c.kind == kind)
-        .unwrap_or_else(|| panic!("{kind:?} not reported: {:?}", decision.constraints))
-}
-
 #[test]
 fn the_verifier_tightens_the_tilt_cone_by_the_bound_near_the_skin_only() {
     // 34.8 degrees, turning by 0.29 degrees to 35.09: inside 45, outside 45 - 10.

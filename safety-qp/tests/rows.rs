@@ -10,14 +10,6 @@ fn filter() -> SafetyFilter {
     SafetyFilter::new(Limits::default(), FilterSettings::default()).unwrap()
 }
 
-fn report(decision: &Decision, kind: ConstraintKind) -> &ConstraintReport {
-    decision
-        .constraints
-        .iter()
-        .find(|c| c.kind == kind)
-        .unwrap_or_else(|| panic!("{kind:?} not reported: {:?}", decision.constraints))
-}
-
 /// Runs a nominal that should bind `kind` and one that should not, and checks both.
 fn binds_and_not(kind: ConstraintKind, state: &FilterState, binding: [f64; 6], free: [f64; 6]) {
     let mut filter = filter();

@@ -236,12 +236,12 @@ fn local_fit(points: &[[f64; 3]], x: f64, y: f64, depth_noise_m: f64) -> Option<
     let residual_sq: f64 = points.iter().map(|p| (p[2] - row(p).dot(&c)).powi(2)).sum();
     let dof = (points.len() - 6) as f64;
     let residual = (residual_sq / dof).sqrt();
-    if !(residual <= MAX_LOCAL_RESIDUAL_M) {
+    if !residual.is_finite() || residual > MAX_LOCAL_RESIDUAL_M {
         return None;
     }
     let sigma = residual.max(depth_noise_m);
     let turn_rate = turn_rate_rad_per_m(&c);
-    if !(turn_rate <= MAX_TURN_RATE_RAD_PER_M) {
+    if !turn_rate.is_finite() || turn_rate > MAX_TURN_RATE_RAD_PER_M {
         return None;
     }
     let fit = LocalFit {

@@ -57,6 +57,19 @@ pub fn rotation_down_tilted(tilt_rad: f64, tilt_azimuth: f64, yaw: f64) -> [f64;
     q.scaled_axis().into()
 }
 
+/// The report of one constraint family in a decision (a family the filter did not report
+/// fails the test).
+pub fn report(
+    decision: &safety_qp::Decision,
+    kind: safety_qp::ConstraintKind,
+) -> &safety_qp::ConstraintReport {
+    decision
+        .constraints
+        .iter()
+        .find(|c| c.kind == kind)
+        .unwrap_or_else(|| panic!("{kind:?} not reported: {:?}", decision.constraints))
+}
+
 /// The flat skin as a height map.
 pub fn flat_skin() -> SurfaceSpec {
     SurfaceSpec::HeightMap {
