@@ -239,12 +239,14 @@ pub struct ArmMask<'a> {
 
 impl ArmMask<'_> {
     /// Whether `p` lies on the arm or the probe. Registration runs with the probe hovering
-    /// clear of the skin, so everything above the probe face is taken to be the robot too.
+    /// clear of the skin, so everything behind the plane of the probe face (on the arm's side
+    /// of it) is taken to be the robot too.
     pub fn covers(&self, p: &[f64; 3]) -> bool {
         let point = Vector3::from(*p);
         let flange = self.kinematics.flange(&self.q_rad).translation.vector;
-        let tcp = self.kinematics.fk(&self.q_rad).translation.vector;
-        if point.z >= tcp.z {
+        let tcp_pose = self.kinematics.fk(&self.q_rad);
+        let tcp = tcp_pose.translation.vector;
+        if (point - tcp).dot(&(tcp_pose.rotation * Vector3::z())) <= 0.0 {
             return true;
         }
         // Distance from p to the segment flange..tcp: clamp the projection onto the segment.

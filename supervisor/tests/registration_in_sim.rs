@@ -72,9 +72,9 @@ fn the_survey_bounds_the_true_skin_normal_on_every_task() {
         depth_noise_m: v.depth_noise_m,
     };
     let mut failures = Vec::new();
-    // Start pose 0, the one the demo and the campaigns use; on the flank tasks the arm
-    // hangs over the skin under start poses 3 and 6 and hides it from every viewpoint, and
-    // preflight refuses them (see the issue note).
+    // Start pose 0, the one the demo and the campaigns use. Under most other start poses of the
+    // flank tasks no viewpoint of this survey sees the skin where the probe axis meets it, and
+    // preflight refuses them (the issue note has the figures).
     for (subject, task, start_pose) in sim::HELD_OUT_NAMES
         .iter()
         .flat_map(|s| (1..=5).map(move |t| (*s, t, 0)))
