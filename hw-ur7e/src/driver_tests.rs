@@ -554,11 +554,20 @@ impl Minter {
         s: &RobotState,
         nominal: [f64; 6],
     ) -> Option<safety_qp::VerifiedCommand> {
+        let state = self.filter_state(driver, s);
+        let command = self.filter.tick(&state, &nominal).command()?.clone();
+        self.previous = command.step();
+        self.commanded = Some(command.target());
+        Some(command)
+    }
+
+    /// The filter's view of state `s` for the next tick, its age measured by the driver now.
+    fn filter_state(&mut self, driver: &Driver, s: &RobotState) -> safety_qp::FilterState {
         use safety_qp::{FilterState, JointState, Pose, StiffnessBounds, Wrench};
         let j = self.kin.jacobian(&s.q);
         let limits = self.kin.limits();
         self.tick += 1;
-        let state = FilterState {
+        FilterState {
             tick: self.tick,
             tick_period_s: 1.0 / 15.0,
             commanded_pose: self
@@ -585,11 +594,7 @@ impl Minter {
             },
             surface: None,
             scanning: false,
-        };
-        let command = self.filter.tick(&state, &nominal).command()?.clone();
-        self.previous = command.step();
-        self.commanded = Some(command.target());
-        Some(command)
+        }
     }
 }
 
@@ -721,6 +726,43 @@ fn wait_fault(driver: &Driver) -> (Fault, Instant) {
         std::thread::sleep(Duration::from_millis(1));
     }
     panic!("no fault; events {:?}", driver.events());
+}
+
+#[test]
+fn a_state_older_than_the_freshness_limit_gets_no_verified_command() {
+    let twin = Twin::start(TwinConfig::ephemeral(Clock::RealTime), Box::new(FreeSpace)).unwrap();
+    let driver = Driver::connect(config(&twin)).unwrap();
+    let mut minter = Minter::new(&driver);
+    // Held 30 ms while the robot streams on: three times the 10 ms freshness limit, so that no
+    // scheduling delay can make it look fresh. The documented response: neither the filtered
+    // step nor any fallback verifies, and the decision is a safe stop (the supervisor's
+    // `filter/safe_stop` fault stops the arm).
+    let stale = driver.state().unwrap();
+    std::thread::sleep(Duration::from_millis(30));
+    let state = minter.filter_state(&driver, &stale);
+    assert!(
+        state.measurement_age_s >= 0.030,
+        "{}",
+        state.measurement_age_s
+    );
+    let decision = minter.filter.tick(&state, &NOMINAL_X);
+    assert!(decision.command().is_none(), "{:?}", decision.outcome);
+    assert!(
+        decision
+            .verification
+            .failures()
+            .contains(&safety_qp::LimitKind::Freshness),
+        "{:?}",
+        decision.verification
+    );
+    // The same step from a state just received verifies (retrying while the machine is loaded).
+    let rx = driver.subscribe();
+    let fresh = (0..100).find_map(|_| {
+        let s = rx.recv_timeout(Duration::from_secs(5)).unwrap();
+        minter.mint(&driver, &s, NOMINAL_X)
+    });
+    assert!(fresh.is_some(), "no fresh state verified");
+    driver.stop();
 }
 
 #[test]
