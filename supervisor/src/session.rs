@@ -1464,6 +1464,11 @@ impl Run {
                 if let (Some((commanded, _)), Some(waypoint)) = (self.commanded, waypoint)
                     && motion::reached(&commanded, &waypoint, ARRIVAL.0, ARRIVAL.1)
                 {
+                    // Rendering or capturing the view and fusing the views take longer than the
+                    // driver's command deadline: hold the arm at the viewpoint meanwhile (the
+                    // next command starts from rest).
+                    self.driver.stop();
+                    self.commanded = Some((commanded, Step::default()));
                     match self.survey_viewpoint_reached(r) {
                         Err(why) => self.refuse_session(&why),
                         Ok(()) if self.survey.is_none() => {
