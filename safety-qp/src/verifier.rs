@@ -92,6 +92,11 @@ pub struct Verification {
 }
 
 impl Verification {
+    /// The margin of one limit, if it was checked.
+    pub fn margin(&self, limit: LimitKind) -> Option<&LimitMargin> {
+        self.margins.iter().find(|m| m.limit == limit)
+    }
+
     /// Limits that failed.
     pub fn failures(&self) -> Vec<LimitKind> {
         self.margins
@@ -583,9 +588,7 @@ mod tests {
 
     fn margin(verification: &Verification, limit: LimitKind) -> &LimitMargin {
         verification
-            .margins
-            .iter()
-            .find(|m| m.limit == limit)
+            .margin(limit)
             .unwrap_or_else(|| panic!("{limit:?} not checked: {verification:?}"))
     }
 

@@ -17,9 +17,7 @@ fn verdict(state: &FilterState, step: [f64; 6]) -> Verification {
 
 fn margin(verification: &Verification, limit: LimitKind) -> &LimitMargin {
     verification
-        .margins
-        .iter()
-        .find(|m| m.limit == limit)
+        .margin(limit)
         .unwrap_or_else(|| panic!("{limit:?} not checked: {verification:?}"))
 }
 

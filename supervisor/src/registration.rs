@@ -1,6 +1,8 @@
-//! Body-surface registration: the skin as a smooth height field `z = f(x, y)` over the scan
-//! region, fitted by least squares (faer) to the points of one depth image, and handed to the
-//! safety filter as a height map.
+//! Body-surface registration: depth images to skin points (back-projection, upward-facing
+//! points, the arm masked out), and the skin as a smooth height field `z = f(x, y)` over the
+//! scan region, fitted by least squares (faer) to the points of one or more depth views. The
+//! survey (module `survey`) refines it with local fits and normal bounds; both become the safety
+//! filter's height map through [`height_map`].
 //!
 //! Model: a bivariate polynomial of total degree [`DEGREE`] in coordinates normalised to the
 //! region, `f(x, y) = sum_{i+j<=4} c_ij xn^i yn^j`. Points that do not belong to the skin (the arm

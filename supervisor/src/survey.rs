@@ -99,6 +99,25 @@ struct LocalFit {
     points: usize,
 }
 
+/// The row `[1, u, v, u², uv, v²]` of the local quadratic at `(x, y)` about `centre`, with
+/// `u, v` in units of [`LOCAL_RADIUS_M`] (which keeps `AᵀA` well conditioned).
+fn quadratic_row(centre: (f64, f64), x: f64, y: f64) -> Vector6<f64> {
+    let (u, v) = (
+        (x - centre.0) / LOCAL_RADIUS_M,
+        (y - centre.1) / LOCAL_RADIUS_M,
+    );
+    Vector6::new(1.0, u, v, u * u, u * v, v * v)
+}
+
+/// The cells within `reach` cells of cell `index` (along x and y, clipped to the grid) of an
+/// `nx` by `ny` grid, x fastest.
+fn cells_around(index: usize, reach: i64, nx: usize, ny: usize) -> impl Iterator<Item = usize> {
+    let (cx, cy) = ((index % nx) as i64, (index / nx) as i64);
+    let xs = (cx - reach).max(0)..=(cx + reach).min(nx as i64 - 1);
+    ((cy - reach).max(0)..=(cy + reach).min(ny as i64 - 1))
+        .flat_map(move |iy| xs.clone().map(move |ix| iy as usize * nx + ix as usize))
+}
+
 impl LocalFit {
     /// Derivatives of the fit's row `[1, u, v, u², uv, v²]` (u, v in units of the radius)
     /// with respect to x and y at `(x, y)`: the slopes are these dotted with the
@@ -113,9 +132,7 @@ impl LocalFit {
     }
 
     fn height_at(&self, x: f64, y: f64) -> f64 {
-        let s = LOCAL_RADIUS_M;
-        let (u, v) = ((x - self.centre.0) / s, (y - self.centre.1) / s);
-        Vector6::new(1.0, u, v, u * u, u * v, v * v).dot(&self.coefficients)
+        quadratic_row(self.centre, x, y).dot(&self.coefficients)
     }
 
     fn normal_at(&self, x: f64, y: f64) -> Vector3<f64> {
@@ -162,19 +179,11 @@ impl<'a> Binned<'a> {
         let Some(centre) = region.cell_of(x, y) else {
             return Vec::new();
         };
-        let (cx, cy) = ((centre % nx) as i64, (centre / nx) as i64);
-        let mut out = Vec::new();
-        for iy in (cy - reach).max(0)..=(cy + reach).min(ny as i64 - 1) {
-            for ix in (cx - reach).max(0)..=(cx + reach).min(nx as i64 - 1) {
-                for &i in &self.bins[iy as usize * nx + ix as usize] {
-                    let p = self.points[i as usize];
-                    if (p[0] - x).powi(2) + (p[1] - y).powi(2) <= radius * radius {
-                        out.push(p);
-                    }
-                }
-            }
-        }
-        out
+        cells_around(centre, reach, nx, ny)
+            .flat_map(|cell| &self.bins[cell])
+            .map(|&i| self.points[i as usize])
+            .filter(|p| (p[0] - x).powi(2) + (p[1] - y).powi(2) <= radius * radius)
+            .collect()
     }
 }
 
@@ -218,12 +227,7 @@ fn local_fit(points: &[[f64; 3]], x: f64, y: f64, depth_noise_m: f64) -> Option<
     if quadrants.iter().any(|&n| n < MIN_QUADRANT_POINTS) {
         return None;
     }
-    // Coordinates in units of the radius keep AᵀA well conditioned.
-    let scale = LOCAL_RADIUS_M;
-    let row = |p: &[f64; 3]| {
-        let (u, v) = ((p[0] - x) / scale, (p[1] - y) / scale);
-        Vector6::new(1.0, u, v, u * u, u * v, v * v)
-    };
+    let row = |p: &[f64; 3]| quadratic_row((x, y), p[0], p[1]);
     let mut ata = Matrix6::<f64>::zeros();
     let mut atb = Vector6::<f64>::zeros();
     for p in points {
@@ -293,17 +297,10 @@ impl NormalMap {
         }
         let turn_rates = (0..nx * ny)
             .map(|index| {
-                let (cx, cy) = ((index % nx) as i64, (index / nx) as i64);
-                let r = TURN_RATE_REACH_CELLS;
-                let mut rate = MIN_TURN_RATE_RAD_PER_M;
-                for iy in (cy - r).max(0)..=(cy + r).min(ny as i64 - 1) {
-                    for ix in (cx - r).max(0)..=(cx + r).min(nx as i64 - 1) {
-                        if let Some(f) = &cells[iy as usize * nx + ix as usize] {
-                            rate = rate.max(TURN_RATE_MARGIN * f.turn_rate_rad_per_m);
-                        }
-                    }
-                }
-                rate
+                cells_around(index, TURN_RATE_REACH_CELLS, nx, ny)
+                    .filter_map(|cell| cells[cell].as_ref())
+                    .map(|f| TURN_RATE_MARGIN * f.turn_rate_rad_per_m)
+                    .fold(MIN_TURN_RATE_RAD_PER_M, f64::max)
             })
             .collect();
         Self {
