@@ -504,10 +504,47 @@ impl Ur7e {
         (q, err)
     }
 
+    /// How far the elbow stands above the straight line from the shoulder to wrist 1, m
+    /// (vertical component of its offset from the nearest point of that segment; negative: the
+    /// elbow hangs below it). An elbow-up arm keeps its upper arm and elbow high over a patient
+    /// lying in front of it; an elbow-down one sweeps them low beside the body.
+    pub fn elbow_rise_m(&self, q: &Joints) -> f64 {
+        let frames = self.link_frames(q);
+        let shoulder = frames[2].translation.vector;
+        let elbow = frames[3].translation.vector;
+        let wrist = frames[4].translation.vector;
+        let line = wrist - shoulder;
+        let s = ((elbow - shoulder).dot(&line) / line.norm_squared().max(1e-12)).clamp(0.0, 1.0);
+        (elbow - (shoulder + line * s)).z
+    }
+
+    /// Inverse kinematics restricted to elbow-up solutions ([`Self::elbow_rise_m`] > 0): the
+    /// one nearest `current` within limits, polished on the URDF chain. For choosing the
+    /// configuration an arm is brought to over a patient; [`Self::ik`] then stays on its branch.
+    pub fn ik_elbow_up(
+        &self,
+        tcp: &Isometry3<f64>,
+        current: &Joints,
+    ) -> Result<Joints, KinematicsError> {
+        self.ik_among(tcp, current, |q| self.elbow_rise_m(q) > 0.0, false)
+    }
+
     /// Inverse kinematics: the closed-form solution nearest `current` (joint-space distance) that
     /// lies within limits, polished on the URDF chain; the damped-least-squares fallback from
     /// `current` when the closed form gives nothing usable. The result reproduces `tcp` to 1e-9.
     pub fn ik(&self, tcp: &Isometry3<f64>, current: &Joints) -> Result<Joints, KinematicsError> {
+        self.ik_among(tcp, current, |_| true, true)
+    }
+
+    /// The closed-form solutions that `accept` admits, nearest `current` first, polished; with
+    /// `fallback`, damped least squares from `current` when none reaches the pose.
+    fn ik_among(
+        &self,
+        tcp: &Isometry3<f64>,
+        current: &Joints,
+        accept: impl Fn(&Joints) -> bool,
+        fallback: bool,
+    ) -> Result<Joints, KinematicsError> {
         let finite = tcp.translation.vector.iter().all(|v| v.is_finite())
             && tcp.rotation.coords.iter().all(|v| v.is_finite())
             && current.iter().all(|v| v.is_finite());
@@ -518,6 +555,7 @@ impl Ur7e {
             .ik_closed_form(tcp, current[5])
             .iter()
             .filter_map(|q| self.nearest_turns(q, current))
+            .filter(|q| accept(q))
             .map(|q| {
                 (
                     q.iter()
@@ -535,19 +573,21 @@ impl Ur7e {
         let mut best_err = Vector6::repeat(f64::INFINITY);
         for (_, q) in candidates.iter().take(2) {
             let (q, e) = self.ik_dls(tcp, q, 20);
-            if tol(&e) && self.within_limits(&q, 0.0) {
+            if tol(&e) && self.within_limits(&q, 0.0) && accept(&q) {
                 return Ok(q);
             }
             if e.norm() < best_err.norm() {
                 best_err = e;
             }
         }
-        let (q, e) = self.ik_dls(tcp, current, 200);
-        if tol(&e) && self.within_limits(&q, 0.0) {
-            return Ok(q);
-        }
-        if e.norm() < best_err.norm() {
-            best_err = e;
+        if fallback {
+            let (q, e) = self.ik_dls(tcp, current, 200);
+            if tol(&e) && self.within_limits(&q, 0.0) {
+                return Ok(q);
+            }
+            if e.norm() < best_err.norm() {
+                best_err = e;
+            }
         }
         Err(KinematicsError::Unreachable {
             residual_m: best_err.fixed_rows::<3>(0).norm(),
@@ -730,6 +770,37 @@ mod tests {
         assert!(
             total > 300 * 5,
             "closed form found too few solutions ({total})"
+        );
+    }
+
+    #[test]
+    fn ik_elbow_up_gives_an_elbow_up_solution_of_the_pose_or_none() {
+        let m = Ur7e::shipped();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let (mut up, mut down_only) = (0, 0);
+        for _ in 0..500 {
+            let q: Joints = std::array::from_fn(|_| rng.random_range(-3.0..3.0));
+            let target = m.fk(&q);
+            let elbow_up_exists = m
+                .ik_closed_form(&target, q[5])
+                .iter()
+                .any(|s| m.elbow_rise_m(s) > 0.0 && m.within_limits(s, 0.0));
+            match m.ik_elbow_up(&target, &[0.0; 6]) {
+                Ok(sol) => {
+                    up += 1;
+                    assert!(m.elbow_rise_m(&sol) > 0.0);
+                    let e = pose_error(&m.fk(&sol), &target);
+                    assert!(e.norm() < 1e-8, "error {e}");
+                }
+                Err(_) => {
+                    down_only += 1;
+                    assert!(!elbow_up_exists, "an elbow-up solution of {q:?} was missed");
+                }
+            }
+        }
+        assert!(
+            up > 100,
+            "only {up} elbow-up solutions ({down_only} without)"
         );
     }
 

@@ -265,19 +265,58 @@ impl ArmMask<'_> {
     }
 }
 
+/// Horizontal size of the columns in which only the top surface is kept as skin, m.
+const TOP_SURFACE_BIN_M: f64 = 0.002;
+/// Depth noise allowed below a column's top point on top of the skin's own rise, m.
+const TOP_SURFACE_NOISE_M: f64 = 0.001;
+
 /// The points of a depth frame inside `region` whose normal has a vertical component of at
-/// least `min_up` and that are not on the arm (where a mask is given): the candidate skin
-/// points of one view.
+/// least `min_up`, that are not on the arm (where a mask is given), and that lie on the top
+/// surface of their column: the candidate skin points of one view.
+///
+/// Nothing but the (masked) arm is above the skin of a patient lying on a bed, so in each
+/// column the skin is the highest surface. A view past the edge of the body also sees the bed
+/// under an overhanging flank, in the same columns as the skin and tens of millimetres below
+/// it. A point is compared with the highest point of the 3 x 3 [`TOP_SURFACE_BIN_M`] columns
+/// around its own (one column alone may hold only bed points where the skin is sampled
+/// sparsely). Skin whose normal has vertical component `u` rises at most `sqrt(1 - u²) / u`
+/// per metre of horizontal travel, and two points of that block lie at most `3 sqrt(2)` bins
+/// apart, so a point further below the block's top than that rise plus depth noise is another
+/// surface.
 pub fn skin_points(
     frame: &DepthFrame,
     region: &Region,
     arm: Option<&ArmMask>,
     min_up: f64,
 ) -> Result<Vec<[f64; 3]>, RegistrationError> {
-    Ok(frame
+    let points: Vec<[f64; 3]> = frame
         .upward_points(min_up)?
         .into_iter()
         .filter(|p| region.contains(p[0], p[1]) && !arm.is_some_and(|m| m.covers(p)))
+        .collect();
+    let u = min_up.clamp(0.1, 1.0);
+    let depth = (1.0 - u * u).sqrt() / u * 3.0 * std::f64::consts::SQRT_2 * TOP_SURFACE_BIN_M
+        + TOP_SURFACE_NOISE_M;
+    let column = |p: &[f64; 3]| {
+        (
+            (p[0] / TOP_SURFACE_BIN_M).floor() as i64,
+            (p[1] / TOP_SURFACE_BIN_M).floor() as i64,
+        )
+    };
+    let mut top = std::collections::HashMap::new();
+    for p in &points {
+        let z = top.entry(column(p)).or_insert(f64::NEG_INFINITY);
+        *z = p[2].max(*z);
+    }
+    let block_top = |(cx, cy): (i64, i64)| {
+        (-1..=1)
+            .flat_map(|dx| (-1..=1).map(move |dy| (cx + dx, cy + dy)))
+            .filter_map(|c| top.get(&c).copied())
+            .fold(f64::NEG_INFINITY, f64::max)
+    };
+    Ok(points
+        .into_iter()
+        .filter(|p| p[2] >= block_top(column(p)) - depth)
         .collect())
 }
 

@@ -47,7 +47,7 @@ impl Scene {
         let kin = Ur7e::with_probe(tool);
         let home = hw_ur7e::TwinConfig::default().initial_q_rad;
         let ready_q_rad = kin
-            .ik(&ready_pose, &home)
+            .ik_elbow_up(&ready_pose, &home)
             .map_err(|e| SceneError(format!("ready pose unreachable: {e}")))?;
         let t = start_pose.translation.vector;
         Ok(Self {

@@ -6,11 +6,13 @@
 //! points around the cell and a bound on its error, or nothing where no view supports one.
 //!
 //! The bound of an estimate (DESIGN.md section 4; `shared/notes/normal-estimation.md` 5a, 5c):
-//! - **fit**: a local quadratic `z = a + b x + c y + d x² + e xy + f y²` fitted to the points of
-//!   one view within [`LOCAL_RADIUS_M`] of the cell centre and evaluated at the query point;
-//!   the slope there is linear in the coefficients, whose covariance is `σ² (AᵀA)⁻¹` with `σ`
-//!   the residual (floored at the depth noise), and the normal's angle error is at most the
-//!   slope error (`d atan(s) / ds <= 1`), so `k σ_slope` bounds it at `k` standard deviations;
+//! - **fit**: a local quadratic `w = a + b u + c v + d u² + e uv + f v²` fitted to the points
+//!   of one view within [`LOCAL_RADIUS_M`] (horizontally) of the cell centre, in the frame of
+//!   their best plane (`w` along its normal, so a steep flank is a gentle patch), and evaluated
+//!   at the skin point over the query point; the slope there is linear in the coefficients,
+//!   whose covariance is `σ² (AᵀA)⁻¹` with `σ` the residual (floored at the depth noise), and
+//!   the normal's angle error is at most the slope error (`d atan(s) / ds <= 1`), so
+//!   `k σ_slope` bounds it at `k` standard deviations;
 //! - **calibration**: the camera's extrinsic rotation tolerance;
 //! - **breathing**: how far the normal turns between the view's instant and any other.
 //!
@@ -25,7 +27,7 @@
 use crate::registration::{
     COVERAGE_CELL_M, Region, RegisteredSurface, RegistrationError, height_map,
 };
-use nalgebra::{Isometry3, Matrix6, Translation3, Vector3, Vector6};
+use nalgebra::{Isometry3, Matrix3, Matrix6, Rotation3, Translation3, Vector3, Vector6};
 use safety_qp::{NormalBound, SurfaceSpec, probe_axis};
 
 /// Radius of the neighbourhood of a cell centre that a local fit uses, m.
@@ -39,9 +41,14 @@ const SLOPE_SIGMAS: f64 = 3.0;
 /// Largest residual of a local fit, m: skin is smooth at the 10 mm scale, so more means the
 /// neighbourhood mixes surfaces (skin and bed, or a masked arm's edge).
 const MAX_LOCAL_RESIDUAL_M: f64 = 0.001;
+/// Smallest vertical component of a neighbourhood's best-plane normal: skin the wrist camera
+/// keeps faces up at least this much ([`crate::sensors::DepthView::min_upward_normal`]), so a
+/// plane turned further is a wall or an edge, not a patch of skin.
+const MIN_PLANE_UP: f64 = 0.2;
 /// Largest turn rate of the normal per metre of horizontal travel a local fit may have,
-/// rad/m: a steep flank of 60 mm radius seen as a height field reaches about 70; more means
-/// the fit straddles an edge, not a patch of skin.
+/// rad/m: skin of 60 mm radius turns its normal by 17 rad per metre along it, about 83 per
+/// horizontal metre where its normal is as steep as the wrist camera keeps (vertical component
+/// 0.2); more means the fit straddles an edge, not a patch of skin.
 const MAX_TURN_RATE_RAD_PER_M: f64 = 150.0;
 /// Margin on the turn rates seen (the local fits measure them at a 10 mm scale, against 4 mm
 /// finite differences of the true normal: within 10% on the flank in the registration tests).
@@ -88,10 +95,17 @@ pub struct NormalMap {
     pub inconsistent_cells: usize,
 }
 
-/// A local quadratic fit of one view around one cell centre.
+/// A local quadratic fit of one view around one cell centre, in a frame tilted to the
+/// neighbourhood's best plane: `w = f(u, v)` with `w` along the plane's normal. On a steep flank
+/// a height field `z(x, y)` needs terms a quadratic lacks (its slope runs towards infinity
+/// where the side of the body turns vertical); in the plane's frame the same skin is a gentle
+/// patch, and on flat skin the frame is the base frame.
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct LocalFit {
-    centre: (f64, f64),
+    /// Origin of the local frame: the plane's point above or below the cell centre, base frame.
+    origin: Vector3<f64>,
+    /// The local frame (u, v in the plane, w its upward normal) in the base frame.
+    frame: Rotation3<f64>,
     coefficients: Vector6<f64>,
     /// `σ² (AᵀA)⁻¹` of the coefficients.
     covariance: Matrix6<f64>,
@@ -99,14 +113,22 @@ struct LocalFit {
     points: usize,
 }
 
-/// The row `[1, u, v, u², uv, v²]` of the local quadratic at `(x, y)` about `centre`, with
-/// `u, v` in units of [`LOCAL_RADIUS_M`] (which keeps `AᵀA` well conditioned).
-fn quadratic_row(centre: (f64, f64), x: f64, y: f64) -> Vector6<f64> {
-    let (u, v) = (
-        (x - centre.0) / LOCAL_RADIUS_M,
-        (y - centre.1) / LOCAL_RADIUS_M,
-    );
+/// The row `[1, u, v, u², uv, v²]` of the local quadratic at local `(u, v)` (m), in units of
+/// [`LOCAL_RADIUS_M`] (which keeps `AᵀA` well conditioned).
+fn quadratic_row(u: f64, v: f64) -> Vector6<f64> {
+    let (u, v) = (u / LOCAL_RADIUS_M, v / LOCAL_RADIUS_M);
     Vector6::new(1.0, u, v, u * u, u * v, v * v)
+}
+
+/// Derivatives of [`quadratic_row`] with respect to `u` and `v` (m): the fit's slopes there are
+/// these dotted with the coefficients.
+fn slope_rows(u: f64, v: f64) -> (Vector6<f64>, Vector6<f64>) {
+    let s = LOCAL_RADIUS_M;
+    let (u, v) = (u / s, v / s);
+    (
+        Vector6::new(0.0, 1.0, 0.0, 2.0 * u, v, 0.0) / s,
+        Vector6::new(0.0, 0.0, 1.0, 0.0, u, 2.0 * v) / s,
+    )
 }
 
 /// The cells within `reach` cells of cell `index` (along x and y, clipped to the grid) of an
@@ -119,37 +141,63 @@ fn cells_around(index: usize, reach: i64, nx: usize, ny: usize) -> impl Iterator
 }
 
 impl LocalFit {
-    /// Derivatives of the fit's row `[1, u, v, u², uv, v²]` (u, v in units of the radius)
-    /// with respect to x and y at `(x, y)`: the slopes are these dotted with the
-    /// coefficients.
-    fn slope_rows(&self, x: f64, y: f64) -> (Vector6<f64>, Vector6<f64>) {
-        let s = LOCAL_RADIUS_M;
-        let (u, v) = ((x - self.centre.0) / s, (y - self.centre.1) / s);
-        (
-            Vector6::new(0.0, 1.0, 0.0, 2.0 * u, v, 0.0) / s,
-            Vector6::new(0.0, 0.0, 1.0, 0.0, u, 2.0 * v) / s,
-        )
+    /// Local `(u, v)` of the fitted surface's point whose base-frame `(x, y)` is given: Newton
+    /// steps from the plane's point there (the patch is a graph over x and y wherever its
+    /// normal points up, and the queries lie within a cell of the centre).
+    fn local_at(&self, x: f64, y: f64) -> (f64, f64) {
+        let to_local = self.frame.inverse();
+        let a = to_local * (Vector3::new(x, y, 0.0) - self.origin);
+        let b = to_local * Vector3::z();
+        let on_plane = a - b * (a.z / b.z);
+        let (mut u, mut v) = (on_plane.x, on_plane.y);
+        for _ in 0..8 {
+            let (gu, gv) = slope_rows(u, v);
+            let (fu, fv) = (gu.dot(&self.coefficients), gv.dot(&self.coefficients));
+            let w = quadratic_row(u, v).dot(&self.coefficients);
+            let p = self.origin + self.frame * Vector3::new(u, v, w);
+            let du = self.frame * Vector3::new(1.0, 0.0, fu);
+            let dv = self.frame * Vector3::new(0.0, 1.0, fv);
+            let jacobian = nalgebra::Matrix2::new(du.x, dv.x, du.y, dv.y);
+            let Some(step) = jacobian
+                .try_inverse()
+                .map(|inverse| inverse * nalgebra::Vector2::new(x - p.x, y - p.y))
+            else {
+                break;
+            };
+            u += step.x;
+            v += step.y;
+            if step.norm() < 1e-10 {
+                break;
+            }
+        }
+        (u, v)
     }
 
     fn height_at(&self, x: f64, y: f64) -> f64 {
-        quadratic_row(self.centre, x, y).dot(&self.coefficients)
+        let (u, v) = self.local_at(x, y);
+        let w = quadratic_row(u, v).dot(&self.coefficients);
+        (self.origin + self.frame * Vector3::new(u, v, w)).z
     }
 
     fn normal_at(&self, x: f64, y: f64) -> Vector3<f64> {
-        let (gx, gy) = self.slope_rows(x, y);
-        Vector3::new(
-            -gx.dot(&self.coefficients),
-            -gy.dot(&self.coefficients),
-            1.0,
-        )
-        .normalize()
+        let (u, v) = self.local_at(x, y);
+        let (gu, gv) = slope_rows(u, v);
+        self.frame
+            * Vector3::new(
+                -gu.dot(&self.coefficients),
+                -gv.dot(&self.coefficients),
+                1.0,
+            )
+            .normalize()
     }
 
-    /// [`SLOPE_SIGMAS`] standard deviations of the slope at `(x, y)`.
+    /// [`SLOPE_SIGMAS`] standard deviations of the local slope at the surface point over
+    /// `(x, y)`.
     fn slope_error_at(&self, x: f64, y: f64) -> f64 {
-        let (gx, gy) = self.slope_rows(x, y);
+        let (u, v) = self.local_at(x, y);
+        let (gu, gv) = slope_rows(u, v);
         let variance =
-            (gx.transpose() * self.covariance * gx)[0] + (gy.transpose() * self.covariance * gy)[0];
+            (gu.transpose() * self.covariance * gu)[0] + (gv.transpose() * self.covariance * gv)[0];
         SLOPE_SIGMAS * variance.max(0.0).sqrt()
     }
 }
@@ -188,7 +236,8 @@ impl<'a> Binned<'a> {
 }
 
 /// How fast the normal of the quadratic with coefficients `c` (in units of [`LOCAL_RADIUS_M`])
-/// turns per metre of horizontal travel at its centre, in the worst of 32 directions, rad/m.
+/// turns per metre of travel in its own `(u, v)` plane at its centre, in the worst of 32
+/// directions, rad/m.
 ///
 /// With slope `g`, Hessian `H` (in metres) and normal `n = (-g, 1) / s`, `s = sqrt(1 + |g|²)`,
 /// a horizontal step `d` turns the normal by `|P (H d, 0)| / s` with `P = I - n nᵀ` (the part
@@ -214,49 +263,92 @@ fn turn_rate_rad_per_m(c: &Vector6<f64>) -> f64 {
         .fold(0.0, f64::max)
 }
 
-/// Least-squares quadratic around `(x, y)`, if the points support one on every side.
+/// Least-squares quadratic around the cell centre `(x, y)` in the frame of the points' best
+/// plane, if the points support one on every side.
 fn local_fit(points: &[[f64; 3]], x: f64, y: f64, depth_noise_m: f64) -> Option<LocalFit> {
     if points.len() < MIN_LOCAL_POINTS {
         return None;
     }
+    let count = points.len() as f64;
+    let mean = points
+        .iter()
+        .map(|p| Vector3::from(*p))
+        .sum::<Vector3<f64>>()
+        / count;
+    let scatter = points
+        .iter()
+        .map(|p| {
+            let d = Vector3::from(*p) - mean;
+            d * d.transpose()
+        })
+        .sum::<Matrix3<f64>>();
+    let eigen = scatter.symmetric_eigen();
+    let (smallest, _) = eigen
+        .eigenvalues
+        .iter()
+        .enumerate()
+        .min_by(|a, b| a.1.total_cmp(b.1))?;
+    let plane_normal = eigen.eigenvectors.column(smallest).into_owned();
+    let plane_normal = plane_normal * plane_normal.z.signum();
+    // A NaN normal (degenerate points) fails this too.
+    if plane_normal.z.is_nan() || plane_normal.z < MIN_PLANE_UP {
+        return None;
+    }
+    let frame = Rotation3::rotation_between(&Vector3::z(), &plane_normal)?;
+    let origin = Vector3::new(
+        x,
+        y,
+        mean.z - (plane_normal.x * (x - mean.x) + plane_normal.y * (y - mean.y)) / plane_normal.z,
+    );
+    let to_local = frame.inverse();
+    let local: Vec<Vector3<f64>> = points
+        .iter()
+        .map(|p| to_local * (Vector3::from(*p) - origin))
+        .collect();
     let mut quadrants = [0usize; 4];
-    for p in points {
-        let q = usize::from(p[0] >= x) + 2 * usize::from(p[1] >= y);
-        quadrants[q] += 1;
+    for l in &local {
+        quadrants[usize::from(l.x >= 0.0) + 2 * usize::from(l.y >= 0.0)] += 1;
     }
     if quadrants.iter().any(|&n| n < MIN_QUADRANT_POINTS) {
         return None;
     }
-    let row = |p: &[f64; 3]| quadratic_row((x, y), p[0], p[1]);
     let mut ata = Matrix6::<f64>::zeros();
     let mut atb = Vector6::<f64>::zeros();
-    for p in points {
-        let a = row(p);
+    for l in &local {
+        let a = quadratic_row(l.x, l.y);
         ata += a * a.transpose();
-        atb += a * p[2];
+        atb += a * l.z;
     }
     let inverse = ata.try_inverse()?;
     let c = inverse * atb;
-    let residual_sq: f64 = points.iter().map(|p| (p[2] - row(p).dot(&c)).powi(2)).sum();
-    let dof = (points.len() - 6) as f64;
+    let residual_sq: f64 = local
+        .iter()
+        .map(|l| (l.z - quadratic_row(l.x, l.y).dot(&c)).powi(2))
+        .sum();
+    let dof = (local.len() - 6) as f64;
     let residual = (residual_sq / dof).sqrt();
     if !residual.is_finite() || residual > MAX_LOCAL_RESIDUAL_M {
         return None;
     }
     let sigma = residual.max(depth_noise_m);
-    let turn_rate = turn_rate_rad_per_m(&c);
+    let mut fit = LocalFit {
+        origin,
+        frame,
+        coefficients: c,
+        covariance: inverse * (sigma * sigma),
+        turn_rate_rad_per_m: 0.0,
+        points: points.len(),
+    };
+    // A horizontal step of length d moves the point on the skin by at most d / n_z (n_z the
+    // normal's vertical component there), and a step along the skin is no shorter in the
+    // fit's plane, so the turn per metre of horizontal travel is at most the fit's own over n_z.
+    let up = fit.normal_at(x, y).z;
+    let turn_rate = turn_rate_rad_per_m(&c) / up;
     if !turn_rate.is_finite() || turn_rate > MAX_TURN_RATE_RAD_PER_M {
         return None;
     }
-    let fit = LocalFit {
-        centre: (x, y),
-        coefficients: c,
-        covariance: inverse * (sigma * sigma),
-        turn_rate_rad_per_m: turn_rate,
-        points: points.len(),
-    };
-    let usable =
-        fit.normal_at(x, y).iter().all(|v| v.is_finite()) && fit.slope_error_at(x, y).is_finite();
+    fit.turn_rate_rad_per_m = turn_rate;
+    let usable = up > 0.0 && fit.slope_error_at(x, y).is_finite();
     usable.then_some(fit)
 }
 
@@ -312,16 +404,6 @@ impl NormalMap {
         }
     }
 
-    /// Drops the cells whose local fit lies below `floor_m(x, y)` at their centre.
-    fn forget_below(&mut self, floor_m: impl Fn(f64, f64) -> f64) {
-        for (index, cell) in self.cells.iter_mut().enumerate() {
-            let (x, y) = self.region.cell_centre(index);
-            if cell.is_some_and(|fit| fit.height_at(x, y) < floor_m(x, y)) {
-                *cell = None;
-            }
-        }
-    }
-
     /// The skin height at `(x, y)` from the local fit of its cell, if the cell has one, m.
     pub fn height_at(&self, x: f64, y: f64) -> Option<f64> {
         let index = self.region.cell_of(x, y)?;
@@ -372,9 +454,9 @@ impl NormalMap {
     }
 }
 
-/// A smooth surface this far below the global skin fit is not skin but the bed beside the
-/// body, m: the global fit is within about 15 mm of the skin where the views see it (the
-/// registration tests), and the bed lies 50 mm and more below the skin next to it.
+/// A point this far below the global skin fit is not skin but the bed beside the body, m (the
+/// local fits never see it): the global fit is within about 15 mm of the skin where the views
+/// see it (the registration tests), and the bed lies 50 mm and more below the skin next to it.
 const NOT_SKIN_BELOW_M: f64 = 0.025;
 
 /// Lateral offset allowed between the registered skin point on the probe axis and the true
@@ -419,8 +501,16 @@ impl SkinModel {
     ) -> Result<Self, RegistrationError> {
         let all: Vec<[f64; 3]> = views.iter().flatten().copied().collect();
         let surface = RegisteredSurface::fit_points(&all, region)?;
-        let mut normals = NormalMap::build(views, region, budget);
-        normals.forget_below(|x, y| surface.height_at(x, y) - NOT_SKIN_BELOW_M);
+        let skin_views: Vec<Vec<[f64; 3]>> = views
+            .iter()
+            .map(|view| {
+                view.iter()
+                    .filter(|p| p[2] >= surface.height_at(p[0], p[1]) - NOT_SKIN_BELOW_M)
+                    .copied()
+                    .collect()
+            })
+            .collect();
+        let normals = NormalMap::build(&skin_views, region, budget);
         let mut skin = Self {
             surface,
             spec: SurfaceSpec::HeightMap {
@@ -589,6 +679,44 @@ mod tests {
             px += step;
         }
         out
+    }
+
+    #[test]
+    fn the_side_of_a_narrow_body_is_bounded_where_its_normal_still_faces_up() {
+        // A body of 70 mm radius along y, axis at x = 0.5, z = 0, seen down to 5 mm above its
+        // axis (normal up to 85 deg from vertical): as a height field over x its slope runs to
+        // 14 there, which no quadratic over a 10 mm disc follows; in the local plane's frame it
+        // is a patch of constant curvature.
+        let radius = 0.07;
+        let body = |x: f64| (radius * radius - (x - 0.5).powi(2)).max(0.0).sqrt();
+        let x_low = 0.5 - (radius * radius - 0.005f64.powi(2)).sqrt();
+        let view = grid(|x, _| body(x), (x_low, 0.5), 0.0005);
+        let side = Region {
+            centre_m: [0.45, 0.0],
+            half_extent_m: [0.04, 0.04],
+        };
+        let map = NormalMap::build(&[view], side, &budget());
+        let mut steepest: f64 = 1.0;
+        for ((x, y), cell) in map.cells() {
+            let Some(cell) = cell else { continue };
+            let truth = Vector3::new(x - 0.5, 0.0, body(x)).normalize();
+            assert!(
+                cell.normal.angle(&truth) <= cell.error_rad,
+                "({x}, {y}): {} > {}",
+                cell.normal.angle(&truth),
+                cell.error_rad
+            );
+            // The turn rate per horizontal metre, 1 / (radius n_z), must be covered.
+            assert!(
+                cell.turn_rate_rad_per_m >= 1.0 / (radius * truth.z),
+                "({x}, {y}): turn rate {} below {}",
+                cell.turn_rate_rad_per_m,
+                1.0 / (radius * truth.z)
+            );
+            steepest = steepest.min(truth.z);
+        }
+        // Cells reach down the side to where the normal is 60 deg from vertical at least.
+        assert!(steepest < 0.5, "steepest bounded cell has n_z {steepest}");
     }
 
     #[test]

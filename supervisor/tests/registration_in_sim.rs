@@ -72,13 +72,17 @@ fn the_survey_bounds_the_true_skin_normal_on_every_task() {
         depth_noise_m: v.depth_noise_m,
     };
     let mut failures = Vec::new();
-    // Start pose 0, the one the demo and the campaigns use. Under most other start poses of the
-    // flank tasks no viewpoint of this survey sees the skin where the probe axis meets it, and
-    // preflight refuses them (the issue note has the figures).
-    for (subject, task, start_pose) in sim::HELD_OUT_NAMES
-        .iter()
-        .flat_map(|s| (1..=5).map(move |t| (*s, t, 0)))
-    {
+    // Every task from each of its eight protocol start poses, the three held-out subjects in
+    // turn.
+    for (subject, task, start_pose) in (1..=5u8).flat_map(|task| {
+        (0..8).map(move |pose| {
+            (
+                sim::HELD_OUT_NAMES[(usize::from(task) + pose) % 3],
+                task,
+                pose,
+            )
+        })
+    }) {
         {
             let mut config = SessionConfig::default();
             config.task.task = task;

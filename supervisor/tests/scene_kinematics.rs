@@ -1,5 +1,5 @@
-//! Every task's ready pose is reachable away from singularities, and the descent to the scan
-//! pose needs no large joint motion.
+//! Every task's ready pose is reachable elbow-up away from singularities, and the descent to
+//! the scan pose needs no large joint motion and keeps the elbow up.
 
 use supervisor::config::SessionConfig;
 use supervisor::scene::Scene;
@@ -26,6 +26,15 @@ fn ready_poses_are_well_conditioned() {
                 cond < 60.0,
                 "task {task} pose {start_pose}: condition {cond}"
             );
+            // Elbow up: the upper arm and elbow stay high over the patient and out of the wrist
+            // camera's view of the skin.
+            for (name, q) in [("ready", &q), ("start", &q_start)] {
+                let rise = kin.elbow_rise_m(q);
+                assert!(
+                    rise > 0.1,
+                    "task {task} pose {start_pose}: {name} elbow {rise:.3} m above the shoulder-wrist line"
+                );
+            }
             assert!(
                 dq < 0.3,
                 "task {task} pose {start_pose}: descent moves a joint {dq} rad"
