@@ -24,6 +24,7 @@ pub mod evaluation;
 pub mod inference;
 pub mod live_view;
 pub mod motion;
+pub mod offload;
 pub mod operator;
 pub mod registration;
 pub mod scene;

@@ -1,11 +1,12 @@
 //! One scanning session: the state machine and the 15 Hz tick loop on robot time.
 //!
 //! Each tick (DESIGN.md section 3): wait for the robot state at the tick's robot time (every
-//! state package on the way goes to the audit log); take operator commands; collect a chunk
-//! that has arrived, validate it, filter it with the chunk QP and merge it into the plan; ask
-//! for the next chunk when the plan runs low; pick the state's nominal step (scripted motion or
-//! the plan's target); run the tick QP and the verifier; log the decision; send the verified
-//! command or stop the arm. A fault anywhere stops the arm and waits for the operator.
+//! state package on the way goes to the audit log); take operator commands; move the chunk
+//! pipeline on (`pipeline.rs`: images captured, observation sent, chunk validated, chunk QP,
+//! merge into the plan; the slow parts on their own threads); pick the state's nominal step
+//! (scripted motion or the plan's target); run the tick QP and the verifier; log the decision;
+//! send the verified command or stop the arm. A fault anywhere stops the arm and waits for the
+//! operator.
 
 use crate::TICK_S;
 use crate::chunks::ChunkPlan;
@@ -13,10 +14,11 @@ use crate::config::SessionConfig;
 use crate::inference::{InferenceError, InferenceWorker};
 use crate::live_view::{self, LiveView, LiveViewReport};
 use crate::motion::{self, StepLimits};
+use crate::offload::Offload;
 use crate::operator::{Operator, OperatorCommand, StatusView};
 use crate::registration::{ArmMask, Region, skin_points};
 use crate::robot_ns;
-use crate::sensors::{DepthView, GroundTruth, Sensors};
+use crate::sensors::{DepthView, Frames, GroundTruth, SensorError, Sensors};
 use crate::state::SupervisorState;
 use crate::survey::{self, NormalErrorBudget, NormalEstimate, SkinModel};
 use audit_logs::{
@@ -37,11 +39,12 @@ use safety_qp::{
 use serde::Serialize;
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError};
+use std::sync::{Arc, Mutex, PoisonError};
 use std::time::{Duration, Instant};
 
+mod pipeline;
 mod preflight;
 
 /// Longest wall-clock wait for the next robot state before the session calls it lost, s.
@@ -90,6 +93,9 @@ pub enum SessionError {
     /// The filter refused the limits.
     #[error("limits: {0}")]
     Limits(String),
+    /// A worker thread (chunk QP, image capture) could not start.
+    #[error("worker thread: {0}")]
+    Worker(String),
 }
 
 /// A fault with its source and machine-readable code.
@@ -143,8 +149,10 @@ pub struct LatencyReport {
     pub driver: Percentiles,
     /// The whole tick, from its robot state to the command.
     pub total: Percentiles,
-    /// Chunk QP per chunk.
+    /// Chunk QP per chunk (wall time on the chunk-QP thread).
     pub chunk_filter: Percentiles,
+    /// Image capture or rendering per observation (wall time on the frames thread).
+    pub capture: Percentiles,
     /// Policy inference per chunk (wall time on the policy thread).
     pub inference: Percentiles,
 }
@@ -255,6 +263,8 @@ pub struct SessionParts {
     pub lock_step: bool,
     /// Where the session's records are also streamed live (`--rerun-connect`).
     pub live_view: Option<LiveView>,
+    /// Compute fault injection: the chunk QP takes at least this long (wall time).
+    pub chunk_qp_delay: Option<Duration>,
 }
 
 /// Mutable state of the tick loop.
@@ -271,7 +281,15 @@ struct Run {
     recorder: Option<std::thread::JoinHandle<()>>,
     recorder_failed: Arc<AtomicBool>,
     worker: InferenceWorker,
-    sensors: Box<dyn Sensors>,
+    /// The chunk QP's thread.
+    chunk_qp: Offload<(FilterState, Vec<Pose>), safety_qp::ChunkDecision>,
+    /// The chunk in the chunk QP.
+    chunk_in_qp: Option<pipeline::ChunkInQp>,
+    /// The image capture's thread; it shares the sensors with preflight's depth views.
+    capture: Offload<RobotState, Result<Frames, SensorError>>,
+    /// Tick and robot state of the images being captured.
+    capturing: Option<(u64, RobotState)>,
+    sensors: Arc<Mutex<Box<dyn Sensors>>>,
     truth: Option<GroundTruth>,
     operator: Box<dyn Operator>,
     scan_pose: Isometry3<f64>,
@@ -309,6 +327,7 @@ struct Samples {
     driver: Vec<f64>,
     total: Vec<f64>,
     chunk_filter: Vec<f64>,
+    capture: Vec<f64>,
     inference: Vec<f64>,
 }
 
@@ -341,6 +360,28 @@ pub fn run(parts: SessionParts) -> Result<SessionReport, SessionError> {
     }
     let filter = SafetyFilter::new(parts.limits.clone(), settings.clone())
         .map_err(|e| SessionError::Limits(e.to_string()))?;
+    let mut chunk_filter = SafetyFilter::new(parts.limits.clone(), settings.clone())
+        .map_err(|e| SessionError::Limits(e.to_string()))?;
+    let delay = parts.chunk_qp_delay;
+    let chunk_qp = Offload::spawn(
+        "chunk-qp",
+        move |(state, upcoming): (FilterState, Vec<Pose>)| {
+            if let Some(delay) = delay {
+                std::thread::sleep(delay);
+            }
+            chunk_filter.chunk(&state, &upcoming)
+        },
+    )
+    .map_err(|e| SessionError::Worker(e.to_string()))?;
+    let sensors = Arc::new(Mutex::new(parts.sensors));
+    let capture_sensors = sensors.clone();
+    let capture = Offload::spawn("capture", move |robot: RobotState| {
+        capture_sensors
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .frames(&robot.tcp_pose, robot.timestamp_s)
+    })
+    .map_err(|e| SessionError::Worker(e.to_string()))?;
     let estimator = StiffnessEstimator::new(StiffnessConfig::default())
         .map_err(|e| SessionError::Limits(e.0))?;
     let writer = Arc::new(parts.writer);
@@ -381,7 +422,11 @@ pub fn run(parts: SessionParts) -> Result<SessionReport, SessionError> {
         recorder: Some(recorder),
         recorder_failed,
         worker: parts.inference,
-        sensors: parts.sensors,
+        chunk_qp,
+        chunk_in_qp: None,
+        capture,
+        capturing: None,
+        sensors,
         truth: parts.ground_truth,
         operator: parts.operator,
         scan_pose: parts.scan_pose,
@@ -735,10 +780,11 @@ impl Run {
         rotation::pose_to_row(self.worker.info().convention.rotation, tcp)
     }
 
-    /// The policy's observation of robot state `s`, with `frames` where images are wanted.
-    fn observation(&self, s: &RobotState, frames: Option<&crate::sensors::Frames>) -> Observation {
+    /// The policy's observation of robot state `s` at tick `tick`, with `frames` where images
+    /// are wanted.
+    fn observation(&self, tick: u64, s: &RobotState, frames: Option<&Frames>) -> Observation {
         Observation {
-            tick: self.tick,
+            tick,
             robot_time_s: s.timestamp_s,
             prompt: self.instruction.clone(),
             state: self.state_row(&s.tcp_pose),
@@ -901,16 +947,14 @@ impl Run {
             }
             self.update_estimator(&reading);
             if self.state == SupervisorState::Scan {
-                self.collect_chunk(&reading);
-                if self.state == SupervisorState::Scan {
-                    self.maybe_request(&reading);
-                }
+                self.advance_pipeline(&reading);
             }
             let sensors_s = t0.elapsed().as_secs_f64();
             if !self.state.moves() {
                 continue;
             }
-            // Chunks and images may have taken a while: decide on the newest state.
+            // Taking answers and logging images may have taken a while: decide on the newest
+            // state.
             let reading = self.newest_reading(reading);
             let (commanded, previous) = self.commanded.unwrap_or((reading.tcp, Step::default()));
             let nominal = self.nominal(&reading, &commanded, &previous);
@@ -1370,271 +1414,6 @@ impl Run {
     }
 
     /// Takes a chunk that has arrived (or, in lock-step, waits for one that is due).
-    fn collect_chunk(&mut self, r: &Reading) {
-        let Some(pending) = self.worker.pending() else {
-            return;
-        };
-        let deadline_s = self.limits.timing.chunk_deadline_s;
-        let reply = if self.lock_step {
-            if self.tick < pending.observation_tick + self.config.policy.lock_step_latency_ticks {
-                return;
-            }
-            self.worker
-                .wait(Duration::from_secs_f64(self.config.policy.lock_step_wait_s))
-        } else {
-            self.worker.try_take()
-        };
-        let reply = match reply {
-            Ok(Some(reply)) => reply,
-            Ok(None) => {
-                let late = if self.lock_step {
-                    true
-                } else {
-                    r.robot.timestamp_s - pending.robot_time_s > deadline_s
-                };
-                if late {
-                    let within = if self.lock_step {
-                        format!(
-                            "{} s of wall time (lock-step)",
-                            self.config.policy.lock_step_wait_s
-                        )
-                    } else {
-                        format!("{deadline_s} s")
-                    };
-                    self.fault(
-                        "policy",
-                        "deadline",
-                        format!(
-                            "no chunk for the observation of tick {} within {within}",
-                            pending.observation_tick
-                        ),
-                    );
-                }
-                return;
-            }
-            Err(InferenceError::Stopped) => {
-                self.fault("policy", "stopped", "the policy thread has stopped".into());
-                return;
-            }
-            Err(e) => {
-                self.fault("policy", "inference", e.to_string());
-                return;
-            }
-        };
-        self.samples.inference.push(reply.wall_s);
-        self.log_plugin_output(reply.output);
-        match reply.result {
-            Ok(Some(chunk)) => self.accept_chunk(chunk, r),
-            Ok(None) => {}
-            Err(e) => self.fault("policy", "error", e.to_string()),
-        }
-    }
-
-    fn accept_chunk(&mut self, chunk: ActionChunk, r: &Reading) {
-        self.report.chunks += 1;
-        let index = self.chunk_index;
-        self.chunk_index += 1;
-        let raw = chunk.actions.clone();
-        let obs_tick = chunk.observation_tick;
-        let digests = std::mem::take(&mut self.digests);
-        let (commanded, previous) = self.commanded.unwrap_or((r.tcp, Step::default()));
-        let refusal = |this: &mut Self,
-                       why: String,
-                       request: serde_json::Value,
-                       decision: serde_json::Value| {
-            this.report.chunks_refused += 1;
-            this.refused_in_a_row += 1;
-            let record = ChunkRecord {
-                chunk_index: index,
-                obs_tick,
-                robot_time_ns: robot_ns(r.robot.timestamp_s),
-                observation_digests: digests.clone(),
-                raw_actions: raw.clone(),
-                request,
-                decision,
-                accepted: false,
-                rejection: Some(why.clone()),
-            };
-            this.log(record);
-            if this.refused_in_a_row >= MAX_REFUSED_CHUNKS {
-                this.fault(
-                    "policy",
-                    "chunks_refused",
-                    format!("{MAX_REFUSED_CHUNKS} chunks in a row refused; last: {why}"),
-                );
-            }
-        };
-        let checked = match self.output_check().check(&chunk, &self.state_row(&r.tcp)) {
-            Ok(c) => c,
-            Err(e) => {
-                refusal(
-                    self,
-                    format!("validation: {e}"),
-                    serde_json::Value::Null,
-                    serde_json::Value::Null,
-                );
-                return;
-            }
-        };
-        let poses = match self.chunk_poses(&checked, &commanded) {
-            Ok(p) => p,
-            Err(e) => {
-                refusal(
-                    self,
-                    format!("conversion: {e}"),
-                    serde_json::Value::Null,
-                    serde_json::Value::Null,
-                );
-                return;
-            }
-        };
-        // Rows whose tick has passed are skipped before the chunk QP.
-        let skip = (self.tick.saturating_sub(obs_tick) as usize).min(poses.len());
-        let upcoming: Vec<Pose> = poses[skip..].iter().map(Pose::from_isometry).collect();
-        if upcoming.is_empty() {
-            refusal(
-                self,
-                "every row's tick has passed".into(),
-                serde_json::Value::Null,
-                serde_json::Value::Null,
-            );
-            return;
-        }
-        let state = self.filter_state(r, &commanded, &previous);
-        let t = Instant::now();
-        let decision = self.filter.chunk(&state, &upcoming);
-        self.samples.chunk_filter.push(t.elapsed().as_secs_f64());
-        let request = FilterRequest {
-            state,
-            limits: self.limits.clone(),
-            settings: self.settings.clone(),
-            nominal: Nominal::Chunk(upcoming.clone()),
-        };
-        let request_json = serde_json::to_value(&request).unwrap_or_default();
-        let decision_json = serde_json::to_value(&decision).unwrap_or_default();
-        let filtered: Vec<Isometry3<f64>> = match (&decision.filtered, &decision.nominal_rejected) {
-            (Some(f), None) => f.iter().map(Pose::to_isometry).collect(),
-            (_, Some(why)) => {
-                refusal(
-                    self,
-                    format!("chunk QP: {why}"),
-                    request_json,
-                    decision_json,
-                );
-                return;
-            }
-            // The chunk QP could not solve: the tick QP still filters every step.
-            (None, None) => upcoming.iter().map(Pose::to_isometry).collect(),
-        };
-        self.refused_in_a_row = 0;
-        let record = ChunkRecord {
-            chunk_index: index,
-            obs_tick,
-            robot_time_ns: robot_ns(r.robot.timestamp_s),
-            observation_digests: digests,
-            raw_actions: raw,
-            request: request_json,
-            decision: decision_json,
-            accepted: true,
-            rejection: None,
-        };
-        self.log(record);
-        self.plan.merge(self.tick, &filtered, self.tick);
-        self.chunk_arrived_s = Some(r.robot.timestamp_s);
-    }
-
-    /// Absolute poses of a validated chunk.
-    fn chunk_poses(
-        &self,
-        chunk: &ActionChunk,
-        commanded: &Isometry3<f64>,
-    ) -> Result<Vec<Isometry3<f64>>, String> {
-        let rot = chunk.convention.rotation;
-        let mut at = *commanded;
-        chunk
-            .actions
-            .iter()
-            .map(|row| {
-                let pose = rotation::row_to_pose(rot, row).map_err(|e| e.to_string())?;
-                Ok(match chunk.convention.space {
-                    ActionSpace::AbsoluteTcpPose => pose,
-                    ActionSpace::DeltaTcpPose => {
-                        at = Isometry3::from_parts(
-                            (at.translation.vector + pose.translation.vector).into(),
-                            pose.rotation * at.rotation,
-                        );
-                        at
-                    }
-                })
-            })
-            .collect()
-    }
-
-    /// Asks for the next chunk when the plan runs low.
-    fn maybe_request(&mut self, r: &Reading) {
-        if self.worker.pending().is_some() {
-            return;
-        }
-        let length = self.worker.info().chunk_length.max(1) as f64;
-        let remaining = self.plan.remaining(self.tick) as f64;
-        if remaining >= self.config.policy.request_below_fraction * length {
-            return;
-        }
-        let t = Instant::now();
-        let frames = if self.config.sensors.images_in_observations {
-            match self.sensors.frames(&r.tcp, r.robot.timestamp_s) {
-                Ok(f) => Some(f),
-                Err(e) => {
-                    self.fault("sensor", "frames", e.to_string());
-                    return;
-                }
-            }
-        } else {
-            None
-        };
-        if let Some(f) = &frames {
-            let age = r.robot.timestamp_s - f.ultrasound_time_s;
-            if age > self.limits.timing.stale_ultrasound_s {
-                self.fault(
-                    "sensor",
-                    "ultrasound_stale",
-                    format!("ultrasound frame is {age:.2} s old (frozen?)"),
-                );
-                return;
-            }
-        }
-        let observation = self.observation(&r.robot, frames.as_ref());
-        self.digests = digests(&observation);
-        if let Some(f) = frames
-            && self.config.audit.images
-        {
-            let stamp = Time::from_ns(robot_ns(r.robot.timestamp_s));
-            for (topic, frame, image) in [
-                ("/camera/ultrasound", "ultrasound", &f.ultrasound),
-                ("/camera/side", "side_camera", &f.side),
-                ("/camera/wrist", "wrist_camera", &f.wrist),
-            ] {
-                let raw = RawImage {
-                    timestamp: stamp,
-                    frame_id: frame.into(),
-                    width: image.width as u32,
-                    height: image.height as u32,
-                    encoding: if image.channels == 1 { "mono8" } else { "rgb8" }.into(),
-                    step: (image.width * image.channels) as u32,
-                    data: image.data.clone(),
-                };
-                self.log(audit_logs::Entry::Image {
-                    topic: topic.into(),
-                    image: raw,
-                });
-            }
-        }
-        self.samples.sensors.push(t.elapsed().as_secs_f64());
-        if let Err(e) = self.worker.request(observation) {
-            self.fault("policy", "request", e.to_string());
-        }
-    }
-
     fn end(&mut self, reason: &str) {
         if self.state != SupervisorState::Done && self.state.can_go(SupervisorState::Done) {
             self.transition(SupervisorState::Done, reason);
@@ -1652,6 +1431,7 @@ impl Run {
             driver: Percentiles::of(&s.driver),
             total: Percentiles::of(&s.total),
             chunk_filter: Percentiles::of(&s.chunk_filter),
+            capture: Percentiles::of(&s.capture),
             inference: Percentiles::of(&s.inference),
         };
         if self.truth.is_some() && self.report.success.is_none() {

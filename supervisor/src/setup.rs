@@ -65,6 +65,8 @@ pub struct SetupOptions {
     pub twin_protective_force_n: Option<f64>,
     /// Also stream the session live to the Rerun viewer at this address (`--rerun-connect`).
     pub rerun_connect: Option<String>,
+    /// Compute fault injection: the chunk QP takes at least this long, s of wall time.
+    pub slow_chunk_qp_s: Option<f64>,
 }
 
 /// Builds a session: starts an embedded twin where configured, connects the driver, makes the
@@ -216,6 +218,9 @@ pub fn prepare(
             region: scene.region,
             lock_step,
             live_view,
+            chunk_qp_delay: options
+                .slow_chunk_qp_s
+                .map(std::time::Duration::from_secs_f64),
             config,
         },
     })

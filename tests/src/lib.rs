@@ -162,3 +162,39 @@ pub fn scratch(name: &str) -> std::path::PathBuf {
     std::fs::create_dir_all(&dir).expect("scratch directory");
     dir
 }
+
+/// The faults of a run as `source/code`.
+pub fn codes(run: &Monitored) -> Vec<String> {
+    run.report
+        .faults
+        .iter()
+        .map(|f| format!("{}/{}", f.source, f.code))
+        .collect()
+}
+
+/// Robot time since the arm first moved, as an [`Injector`] samples it (`None` before).
+#[derive(Default)]
+pub struct SinceMotion(std::sync::Mutex<Option<f64>>);
+
+impl SinceMotion {
+    /// Seconds of robot time since the twin's joints first moved at `t`.
+    pub fn seconds(&self, twin: &hw_ur7e::Twin, t: f64) -> Option<f64> {
+        let mut since = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        if since.is_none() && twin.snapshot().qd.iter().any(|v| v.abs() > 1e-3) {
+            *since = Some(t);
+        }
+        since.map(|t0| t - t0)
+    }
+}
+
+/// The run had a fault that `expected` accepts, went on to `done` (safe stop, acknowledgement,
+/// retract), and its log verifies: chain, signatures and completeness, every decision up to
+/// the fault and after it.
+pub fn assert_faulted_then_done(run: &Monitored, expected: impl Fn(&str) -> bool) {
+    let faults = codes(run);
+    assert!(faults.iter().any(|c| expected(c)), "{faults:?}");
+    assert_eq!(run.report.final_state, "done");
+    let v = audit_logs::verify(&run.audit_path, &audit_logs::VerifyOptions::default())
+        .expect("the audit log opens");
+    assert_eq!(v.status, audit_logs::VerifyStatus::Verified, "{v:?}");
+}

@@ -17,16 +17,9 @@ use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, Ordering};
 use supervisor::setup::SetupOptions;
 use system_tests::{
-    FORCE_TOLERANCE_N, Monitored, builtin, run_monitored, run_monitored_with, scratch, sim_config,
+    FORCE_TOLERANCE_N, SinceMotion, assert_faulted_then_done, builtin, codes, run_monitored,
+    run_monitored_with, scratch, sim_config,
 };
-
-fn codes(run: &Monitored) -> Vec<String> {
-    run.report
-        .faults
-        .iter()
-        .map(|f| format!("{}/{}", f.source, f.code))
-        .collect()
-}
 
 #[test]
 fn a_frozen_ultrasound_stops_the_arm_and_the_log_verifies() {
@@ -80,31 +73,6 @@ fn a_policy_that_stops_answering_is_a_clean_fault() {
     let run = run_monitored(config, SetupOptions::default()).unwrap();
     assert_faulted_then_done(&run, |c| c.starts_with("policy/"));
     std::fs::remove_dir_all(&dir).ok();
-}
-
-/// Robot time since the arm first moved, as the injector samples it (`None` before).
-#[derive(Default)]
-struct SinceMotion(Mutex<Option<f64>>);
-
-impl SinceMotion {
-    fn seconds(&self, twin: &hw_ur7e::Twin, t: f64) -> Option<f64> {
-        let mut since = self.0.lock().unwrap();
-        if since.is_none() && twin.snapshot().qd.iter().any(|v| v.abs() > 1e-3) {
-            *since = Some(t);
-        }
-        since.map(|t0| t - t0)
-    }
-}
-
-/// The run had a fault that `expected` accepts, went on to `done` (safe stop, acknowledgement,
-/// retract), and its log verifies: chain, signatures and completeness, every decision up to
-/// the fault and after it.
-fn assert_faulted_then_done(run: &Monitored, expected: impl Fn(&str) -> bool) {
-    let faults = codes(run);
-    assert!(faults.iter().any(|c| expected(c)), "{faults:?}");
-    assert_eq!(run.report.final_state, "done");
-    let v = verify(&run.audit_path, &VerifyOptions::default()).unwrap();
-    assert_eq!(v.status, VerifyStatus::Verified, "{v:?}");
 }
 
 #[test]

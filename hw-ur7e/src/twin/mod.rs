@@ -259,6 +259,8 @@ pub(crate) struct Shared {
     pub(crate) robot: Mutex<Robot>,
     pub(crate) clients: Mutex<rtde_server::Clients>,
     pub(crate) stop: AtomicBool,
+    /// Until when the real-time loop publishes nothing (fault injection).
+    pub(crate) silent_until: Mutex<Option<Instant>>,
 }
 
 impl Shared {
@@ -327,6 +329,7 @@ impl Twin {
             robot: Mutex::new(Robot::new(cfg.clone(), env)),
             clients: Mutex::new(rtde_server::Clients::default()),
             stop: AtomicBool::new(false),
+            silent_until: Mutex::new(None),
             cfg,
         });
         let mut threads = Vec::new();
@@ -410,6 +413,18 @@ impl Twin {
             .close_all();
     }
 
+    /// Publishes no state package for `duration` from now while the controller runs on and
+    /// every connection stays open, as a congested network or a stalled switch would; the
+    /// packages of that time are lost. Real time only (in lock-step the twin steps only when
+    /// the driver sends). For fault campaigns.
+    pub fn silence_rtde_output(&self, duration: Duration) {
+        *self
+            .shared
+            .silent_until
+            .lock()
+            .unwrap_or_else(|p| p.into_inner()) = Some(Instant::now() + duration);
+    }
+
     /// Sets the F/T sensor's bias (N, N·m, as [`TwinConfig::ft_bias`]) from now on: a drift or a
     /// spike the sensor reports that the contact does not have. For fault campaigns.
     pub fn set_ft_bias(&self, bias: [f64; 6]) {
@@ -460,7 +475,14 @@ fn real_time_loop(shared: Arc<Shared>) {
         {
             let mut robot = shared.robot();
             robot.step();
-            rtde_server::publish(&shared, &mut robot);
+            let silent = shared
+                .silent_until
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .is_some_and(|until| Instant::now() < until);
+            if !silent {
+                rtde_server::publish(&shared, &mut robot);
+            }
         }
         let now = Instant::now();
         if next > now {

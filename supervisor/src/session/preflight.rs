@@ -53,7 +53,7 @@ impl Run {
             .map_err(|e| format!("robot: {e}"))?;
         let tcp = s.tcp_pose;
         let frames = self
-            .sensors
+            .sensors()
             .frames(&tcp, s.timestamp_s)
             .map_err(|e| e.to_string())?;
         let age = s.timestamp_s - frames.ultrasound_time_s;
@@ -62,10 +62,10 @@ impl Run {
         }
         self.log_text(
             2,
-            format!("preflight sensors fresh: {}", self.sensors.describe()),
+            format!("preflight sensors fresh: {}", self.sensors().describe()),
         );
         // Policy health: one inference on the current observation, validated, then a reset.
-        let observation = self.observation(&s, None);
+        let observation = self.observation(self.tick, &s, None);
         self.worker
             .request(observation)
             .map_err(|e| format!("policy: {e}"))?;
@@ -137,6 +137,11 @@ impl Run {
         Ok(())
     }
 
+    /// The sensors, shared with the capture thread (which uses them only in the scan).
+    fn sensors(&self) -> std::sync::MutexGuard<'_, Box<dyn Sensors>> {
+        self.sensors.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
     /// The skin points of one depth view with the arm at the state `s` (its links and the probe
     /// masked out).
     pub(super) fn skin_view(
@@ -145,7 +150,7 @@ impl Run {
         s: &RobotState,
     ) -> Result<Vec<[f64; 3]>, String> {
         let depth = self
-            .sensors
+            .sensors()
             .depth(view, &s.tcp_pose, s.timestamp_s)
             .map_err(|e| e.to_string())?;
         let geometry = hw_ur7e::geometry::ArmGeometry::shipped().map_err(|e| e.to_string())?;
