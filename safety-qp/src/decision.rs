@@ -44,6 +44,9 @@ pub enum ConstraintKind {
     EdgeLoad,
     /// Linearised joint positions within limits minus margin (rad).
     Joints,
+    /// Linearised joint step `|(J⁻¹ u_k)_i| <= q̇_max dt`, or braking from a faster previous
+    /// step (rad).
+    JointSpeed,
 }
 
 /// Solver outcome, mapped from Clarabel's and extended with our own cases.

@@ -170,6 +170,10 @@ pub struct JointLimits {
     pub stop_condition: f64,
     /// Speed scale at `stop_condition` (0 < scale <= 1).
     pub min_speed_scale: f64,
+    /// Fastest any joint may turn, rad/s: below the driver's own per-cycle limit (1 rad/s by
+    /// default, which it enforces by stopping the arm), so that a filtered step never trips it
+    /// where the Jacobian turns a slow probe motion into a fast wrist motion.
+    pub max_speed_rad_s: f64,
 }
 
 impl Default for JointLimits {
@@ -179,6 +183,7 @@ impl Default for JointLimits {
             slow_condition: 50.0,
             stop_condition: 500.0,
             min_speed_scale: 0.1,
+            max_speed_rad_s: 0.8,
         }
     }
 }
@@ -291,7 +296,7 @@ impl Limits {
                 "allow_looser_than_default needs a non-empty reason",
             ));
         }
-        let scalars: [(&str, f64, f64, Looser); 22] = [
+        let scalars: [(&str, f64, f64, Looser); 23] = [
             (
                 "force.scan_min_n",
                 self.force.scan_min_n,
@@ -405,6 +410,12 @@ impl Limits {
                 self.joints.min_speed_scale,
                 d.joints.min_speed_scale,
                 Looser::Never,
+            ),
+            (
+                "joints.max_speed_rad_s",
+                self.joints.max_speed_rad_s,
+                d.joints.max_speed_rad_s,
+                Looser::Above,
             ),
             (
                 "timing.stale_state_s",
@@ -650,7 +661,7 @@ mod tests {
     #[test]
     fn nan_negative_inverted_and_looser_values_name_their_field() {
         type Mutation = fn(&mut Limits);
-        let cases: [(Mutation, &str); 11] = [
+        let cases: [(Mutation, &str); 13] = [
             (
                 |l| l.force.edge_cop_max_m = f64::NAN,
                 "force.edge_cop_max_m",
@@ -667,6 +678,8 @@ mod tests {
             (|l| l.workspace.min_m[2] = 0.9, "workspace.max_m.z"),
             (|l| l.workspace.max_m[0] = 2.0, "workspace.x"),
             (|l| l.joints.margin_rad = 0.01, "joints.margin_rad"),
+            (|l| l.joints.max_speed_rad_s = 1.2, "joints.max_speed_rad_s"),
+            (|l| l.joints.max_speed_rad_s = 0.0, "joints.max_speed_rad_s"),
             (
                 |l| l.timing.stale_state_s = f64::INFINITY,
                 "timing.stale_state_s",

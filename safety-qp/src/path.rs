@@ -331,6 +331,7 @@ impl PathBuilder<'_> {
             self.add_edge(problem, k, &edge);
         }
         self.add_joints(problem, k, w_dt);
+        self.add_joint_speed(problem, k);
     }
 
     /// Workspace: `e_i·(p0 + x_k) <= max_i`, `e_i·(p0 + x_k) >= min_i`, `n̂·(p0 + x_k) <= h`,
@@ -747,6 +748,45 @@ impl PathBuilder<'_> {
                 };
                 let (row, may_bind) = self.barrier(k, margin, change, gamma);
                 problem.linear(ConstraintKind::Joints, k - 1, may_bind, row.row());
+            }
+        }
+    }
+}
+
+impl PathBuilder<'_> {
+    /// Joint step of step `k` to first order, mrad: the row of `J⁻¹` for `joint` times the
+    /// step's twist `[dp_k; dφ_k]` (in mm and mrad, as the QP's variables; step 0 is the
+    /// previous commanded step).
+    fn joint_step(&self, joint: usize, k: usize) -> Affine {
+        let inv = self.situation.jacobian_inverse.row(joint);
+        let (dp, dphi) = (self.translation_step(k), self.rotation_step(k));
+        (0..3).fold(Affine::default(), |acc, i| {
+            acc.plus(&dp[i], inv[i]).plus(&dphi[i], inv[3 + i])
+        })
+    }
+
+    /// Joint speed (mrad): `-b_k <= (J⁻¹ u_k)_i <= b_k` with `b_k = max(q̇_max dt, braking)`.
+    /// Braking lets a previous step faster than the limit (the Jacobian changed under it) slow
+    /// down by half of what the acceleration limits allow per step,
+    /// `|J⁻¹_i,t| a dt² + |J⁻¹_i,r| α dt²`, so that the rows never ask for more than the
+    /// acceleration cones can give.
+    fn add_joint_speed(&self, problem: &mut ConicProblem, k: usize) {
+        let (s, l) = (self.situation, self.limits);
+        let limit = l.joints.max_speed_rad_s * s.dt * MM;
+        let a_dt2 = l.acceleration.linear_m_s2 * s.dt * s.dt * MM;
+        let alpha_dt2 = l.acceleration.angular_rad_s2 * s.dt * s.dt * MM;
+        for joint in 0..6 {
+            let inv = s.jacobian_inverse.row(joint);
+            let translation_gain = (inv[0].powi(2) + inv[1].powi(2) + inv[2].powi(2)).sqrt();
+            let rotation_gain = (inv[3].powi(2) + inv[4].powi(2) + inv[5].powi(2)).sqrt();
+            let per_step = translation_gain * a_dt2 + rotation_gain * alpha_dt2;
+            let previous = self.joint_step(joint, 0).constant.abs();
+            let bound = limit.max(previous - 0.5 * k as f64 * per_step) - TIGHTEN;
+            let step = self.joint_step(joint, k);
+            for sign in [1.0, -1.0] {
+                // b_k - sign (J⁻¹ u_k)_i >= 0
+                let row = Affine::default().plus(&step, -sign).plus_constant(bound);
+                problem.linear(ConstraintKind::JointSpeed, k - 1, true, row.row());
             }
         }
     }

@@ -67,6 +67,9 @@ pub enum LimitKind {
     EdgeLoad,
     /// Joint positions within limits minus margin (rad).
     Joints,
+    /// Joint speeds within `joints.max_speed_rad_s` (rad per tick); a step after a faster one
+    /// may only be slower.
+    JointSpeed,
 }
 
 /// One limit's margin: non-negative means inside the limit.
@@ -336,6 +339,17 @@ impl<'a> Checker<'a> {
             self.joint_margin(&self.s.q),
             self.joint_margin(&self.predicted_joints()),
         ));
+        // Joint step per tick, `J⁻¹ [dp; dφ]`, of the previous step and of this one.
+        let joint_step_max = self.limits.joints.max_speed_rad_s * self.s.dt;
+        let speed_margin = |step: &Step| match self.joint_step(step) {
+            Some(dq) => joint_step_max - dq.amax(),
+            None => f64::NAN,
+        };
+        margins.push(recovering(
+            LimitKind::JointSpeed,
+            speed_margin(&self.state.previous_step),
+            speed_margin(self.step),
+        ));
         margins
     }
 
@@ -464,11 +478,21 @@ impl<'a> Checker<'a> {
     /// `q' = q + J⁻¹ [dp; dphi]`, by an LU solve (not the QP's explicit inverse); NaN where the
     /// solve fails.
     fn predicted_joints(&self) -> Vector6<f64> {
-        let twist = Vector6::from(self.step.to_array());
-        match self.s.jacobian.lu().solve(&twist) {
+        match self.joint_step(self.step) {
             Some(dq) => self.s.q + dq,
             None => Vector6::repeat(f64::NAN),
         }
+    }
+
+    /// The joint motion of `step` to first order, `J⁻¹ [dp; dφ]`, rad; none where the
+    /// Jacobian is singular or the result is not finite.
+    fn joint_step(&self, step: &Step) -> Option<Vector6<f64>> {
+        let twist = Vector6::from(step.to_array());
+        self.s
+            .jacobian
+            .lu()
+            .solve(&twist)
+            .filter(|dq| dq.iter().all(|v| v.is_finite()))
     }
 
     /// Smallest distance inside the shrunk joint limits, rad; NaN for a non-finite `q`.

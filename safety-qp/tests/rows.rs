@@ -196,6 +196,39 @@ fn joints_bind_at_the_limit_margin() {
     );
 }
 
+/// A Jacobian whose first joint turns 20 rad per metre of x travel (a wrist near its
+/// singularity does this to a slow probe motion).
+fn geared(mut state: FilterState) -> FilterState {
+    state.joints.jacobian[0][0] = 0.05;
+    state
+}
+
+#[test]
+fn joint_speed_binds_where_the_jacobian_gears_a_slow_step_up() {
+    // q̇_max dt = 0.8 / 15 = 53 mrad per tick; 3 mm of x is 60 mrad of joint 0, 2 mm is 40.
+    let mut state = geared(probe_at(HIGH));
+    state.previous_step = Step::from_array([0.002, 0.0, 0.0, 0.0, 0.0, 0.0]);
+    binds_and_not(
+        ConstraintKind::JointSpeed,
+        &state,
+        [0.003, 0.0, 0.0, 0.0, 0.0, 0.0],
+        [0.002, 0.0, 0.0, 0.0, 0.0, 0.0],
+    );
+}
+
+#[test]
+fn after_a_step_faster_than_the_joint_limit_the_filter_only_slows_down() {
+    // The previous step turned joint 0 by 64 mrad, over the 53 mrad limit (the Jacobian
+    // changed under it): the next step must be slower, not at once within the limit.
+    let mut state = geared(probe_at(HIGH));
+    state.previous_step = Step::from_array([0.0032, 0.0, 0.0, 0.0, 0.0, 0.0]);
+    let decision = filter().tick(&state, &[0.0032, 0.0, 0.0, 0.0, 0.0, 0.0]);
+    let step = decision.command().expect("a command").step().to_array();
+    assert!(step[0] < 0.0032 - 1e-6, "not slower: {step:?}");
+    assert!(step[0] > 0.0, "stopped rather than slowed: {step:?}");
+    assert!(report(&decision, ConstraintKind::JointSpeed).active);
+}
+
 #[test]
 fn normal_unknown_rows_bind_for_sideways_turning_and_approaching_steps_only() {
     let mut state = probe_at([0.0, 0.0, SKIN_Z + 0.005]);
@@ -320,6 +353,11 @@ fn the_verifier_rejects_a_hand_built_violation_of_every_limit() {
             );
     tilted.commanded_pose.rotation_vector_rad = q.scaled_axis().into();
     rejects(&tilted, [0.0, 0.0, 0.0, 0.005, 0.0, 0.0], LimitKind::Tilt);
+    rejects(
+        &geared(high.clone()),
+        [0.003, 0.0, 0.0, 0.0, 0.0, 0.0],
+        LimitKind::JointSpeed,
+    );
     let mut at_joint_limit = high.clone();
     at_joint_limit.joints.positions_rad[2] = 2.9495;
     rejects(
