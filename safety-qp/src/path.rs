@@ -782,11 +782,17 @@ impl PathBuilder<'_> {
             let per_step = translation_gain * a_dt2 + rotation_gain * alpha_dt2;
             let previous = self.joint_step(joint, 0).constant.abs();
             let bound = limit.max(previous - 0.5 * k as f64 * per_step) - TIGHTEN;
+            // |J⁻¹_i,t · dp| + |J⁻¹_i,r · dφ| <= |J⁻¹_i,t| v dt + |J⁻¹_i,r| w dt by
+            // Cauchy-Schwarz and the speed cones: where that is below the bound the row cannot
+            // bind, and it is only reported.
+            let fastest = translation_gain * s.speed_limit_ahead(l, k) * s.dt * MM
+                + rotation_gain * s.w_max_rad_s * s.dt * MM;
+            let may_bind = fastest >= bound;
             let step = self.joint_step(joint, k);
             for sign in [1.0, -1.0] {
                 // b_k - sign (J⁻¹ u_k)_i >= 0
                 let row = Affine::default().plus(&step, -sign).plus_constant(bound);
-                problem.linear(ConstraintKind::JointSpeed, k - 1, true, row.row());
+                problem.linear(ConstraintKind::JointSpeed, k - 1, may_bind, row.row());
             }
         }
     }
