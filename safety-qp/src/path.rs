@@ -238,6 +238,7 @@ impl PathBuilder<'_> {
         for k in 1..=steps {
             self.add_step(&mut problem, k);
         }
+        problem.normalise_objective();
         problem
     }
 
