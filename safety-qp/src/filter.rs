@@ -194,7 +194,7 @@ impl SafetyFilter {
     ) -> Option<(ExportedQp, DefaultSettings<f64>)> {
         let situation = Situation::read(state, &self.limits).ok()?;
         let step = nominal_step(nominal).ok()?;
-        let (problem, _) = self.tick_problem(state, &situation, &step, 0.0);
+        let (problem, _) = self.tick_problem(state, &situation, &step, 0.0, false);
         Some((problem.export(), self.tick_solver.settings()?))
     }
 
@@ -219,6 +219,7 @@ impl SafetyFilter {
         situation: &Situation,
         step: &Step,
         surface_correction_mm: f64,
+        near_forced: bool,
     ) -> (ConicProblem, Vec<f64>) {
         let references = [Reference {
             rotation: situation.commanded.rotation,
@@ -230,7 +231,13 @@ impl SafetyFilter {
             rotation_mrad: step.dphi() * MM,
         };
         let problem = self
-            .builder(state, situation, &references, surface_correction_mm)
+            .builder(
+                state,
+                situation,
+                &references,
+                surface_correction_mm,
+                near_forced,
+            )
             .build(&[target]);
         (problem, stack(&[target]))
     }
@@ -245,7 +252,7 @@ impl SafetyFilter {
     ) -> (ConicProblem, Vec<Reference>, Vec<f64>) {
         let (references, targets) = chunk_references(situation, nominal);
         let problem = self
-            .builder(state, situation, &references, 0.0)
+            .builder(state, situation, &references, 0.0, false)
             .build(&targets);
         (problem, references, stack(&targets))
     }
@@ -265,8 +272,10 @@ impl SafetyFilter {
         decision: &mut Decision,
     ) -> Option<Step> {
         let mut correction_mm = 0.0;
+        let mut near_forced = false;
         for attempt in 0..=SURFACE_RESOLVES {
-            let (problem, nominal_x) = self.tick_problem(state, situation, step, correction_mm);
+            let (problem, nominal_x) =
+                self.tick_problem(state, situation, step, correction_mm, near_forced);
             let (report, x) = solve_or_pass(&mut self.tick_solver, &problem, nominal_x);
             decision.solver = report;
             if !decision.solver.status.usable() {
@@ -281,6 +290,16 @@ impl SafetyFilter {
                     dphi_rad: [x[3] / MM, x[4] / MM, x[5] / MM],
                 }
             };
+            // A step that starts beyond the near distance but ends within it gets the
+            // near-skin limits the verifier will check: solved again with them.
+            if attempt < SURFACE_RESOLVES
+                && !near_forced
+                && !situation.near_ahead(&self.limits, 1)
+                && situation.step_ends_near(&self.limits, &filtered)
+            {
+                near_forced = true;
+                continue;
+            }
             match depth_shortfall_mm(situation, &self.limits, &filtered) {
                 Some((short, margin_left))
                     if attempt < SURFACE_RESOLVES
@@ -333,6 +352,7 @@ impl SafetyFilter {
         situation: &'a Situation,
         references: &'a [Reference],
         surface_correction_mm: f64,
+        near_forced: bool,
     ) -> PathBuilder<'a> {
         PathBuilder {
             state,
@@ -341,6 +361,7 @@ impl SafetyFilter {
             references,
             weights: self.settings.weights(),
             surface_correction_mm,
+            near_forced,
         }
     }
 

@@ -169,6 +169,11 @@ pub(crate) struct PathBuilder<'a> {
     /// filter raises it by what the exact surface query finds the linearised row overestimated
     /// (the surface's curvature and the kinks between height-map cells), then solves again.
     pub(crate) surface_correction_mm: f64,
+    /// Near-skin limits at every step whatever the distance: the tick filter sets it when the
+    /// step's end lies within the near distance although its start does not (a height map's
+    /// first-order distance jumps where its bilinear slope does, between cells), because the
+    /// verifier then applies them.
+    pub(crate) near_forced: bool,
 }
 
 impl PathBuilder<'_> {
@@ -209,14 +214,10 @@ impl PathBuilder<'_> {
         })
     }
 
-    /// Whether near-skin limits apply at step k: in contact, with no known surface, or when the
-    /// probe could be within the near distance after k free-space steps.
+    /// Whether near-skin limits apply at step k ([`Situation::near_ahead`]), or at every step
+    /// where the tick filter forces them.
     fn near_at(&self, k: usize) -> bool {
-        let s = self.situation;
-        let travelled = self.limits.speed.free_m_s * s.dt * k as f64;
-        s.in_contact
-            || s.distance_m
-                .is_none_or(|d| d - travelled <= self.limits.speed.near_distance_m)
+        self.near_forced || self.situation.near_ahead(self.limits, k)
     }
 
     /// Builds the problem for nominal targets (one per reference).

@@ -157,6 +157,26 @@ impl Situation {
         translation_speed_limit(limits, self.in_contact, distance, self.dt) * self.speed_scale
     }
 
+    /// Whether near-skin limits apply `k` steps ahead: in contact, with no known surface, or
+    /// when the probe could be within the near distance after `k` free-space steps.
+    pub(crate) fn near_ahead(&self, limits: &Limits, k: usize) -> bool {
+        let travelled = limits.speed.free_m_s * self.dt * k as f64;
+        self.in_contact
+            || self
+                .distance_m
+                .is_none_or(|d| d - travelled <= limits.speed.near_distance_m)
+    }
+
+    /// Whether the end of `step` from the commanded pose lies within the near distance of the
+    /// surface (where the verifier applies the near-skin limits whatever the start's distance).
+    pub(crate) fn step_ends_near(&self, limits: &Limits, step: &crate::Step) -> bool {
+        self.surface.as_ref().is_some_and(|surface| {
+            let end = step.apply(&self.commanded).translation.vector;
+            let d = surface.query(&end).distance_m;
+            d.is_nan() || d <= limits.speed.near_distance_m
+        })
+    }
+
     /// Current probe axis (commanded pose).
     pub(crate) fn probe_axis(&self) -> Vector3<f64> {
         probe_axis(&self.commanded)

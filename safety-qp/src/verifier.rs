@@ -243,9 +243,11 @@ impl<'a> Checker<'a> {
     /// Whether the skin may be within `distance_m` of the probe during the step, from the raw
     /// state: a measured force of at least the contact threshold in any direction, no known
     /// surface, or either end of the step within `distance_m` of the surface (NaN counts as
-    /// within). The distance is 1-Lipschitz, so along the straight step it stays above
+    /// within). A mesh's distance is 1-Lipschitz, so along the straight step it stays above
     /// `(d_before + d_after - |dp|) / 2`: with both ends beyond the near distance (20 mm) and
-    /// a step the speed limit passes (at most 3.3 mm) the probe cannot touch the skin.
+    /// a step the speed limit passes (at most 3.3 mm) the probe cannot touch the skin. A height
+    /// map's first-order distance is not: it jumps where the bilinear slope does, between cells
+    /// (by a factor of up to 1.7 on a flank whose slope goes from 0.8 to 2 across one cell).
     fn skin_within(&self, distance_m: f64) -> bool {
         let force_n = Vector3::from(self.state.measured_wrench.force_n).norm();
         let within = |d: f64| d.is_nan() || d <= distance_m;

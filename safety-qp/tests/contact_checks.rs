@@ -142,3 +142,43 @@ fn a_rejected_filtered_step_keeps_its_verdict_next_to_the_fallbacks() {
     let response = serde_json::to_value(clean.evaluate().unwrap()).unwrap();
     assert!(response["tick"]["rejected_verification"].is_null());
 }
+
+#[test]
+fn a_step_into_the_near_zone_across_a_slope_jump_gets_the_near_skin_limits() {
+    // A height map whose bilinear slope jumps from 0.8 to 2 at x = 0.01 (a steep flank sampled
+    // at 10 mm): its first-order distance drops from 25 mm to 14 mm across that line, so a
+    // step of 0.4 mm that starts beyond the near distance (20 mm, plus one free-space step of
+    // 3.3 mm) ends within it, where the verifier applies the into-tissue limit.
+    let spec = SurfaceSpec::HeightMap {
+        origin_m: [0.0, -0.01],
+        spacing_m: 0.01,
+        nx: 3,
+        ny: 2,
+        heights_m: vec![0.0, 0.008, 0.028, 0.0, 0.008, 0.028],
+    };
+    let surface = BodySurface::from_spec(&spec).unwrap();
+    let x = 0.0099;
+    let z = 0.8 * x + 0.025 * nalgebra::Vector3::new(-0.8, 0.0, 1.0).norm();
+    let mut state = probe_at([x, 0.0, z]);
+    state.surface = Some(spec);
+    let start = surface.query(&nalgebra::Vector3::new(x, 0.0, z)).distance_m;
+    let end = surface
+        .query(&nalgebra::Vector3::new(x + 0.0004, 0.0, z - 0.0004))
+        .distance_m;
+    assert!(start > 0.0234 && end < 0.02, "{start} -> {end}");
+    // 0.4 mm along x and 0.4 mm down: (0.8 * 0.4 + 0.4) / 1.28 = 0.56 mm into the skin along
+    // the start's normal, beyond the into-tissue limit of 5 mm/s, 0.33 mm per tick.
+    let nominal = [0.0004, 0.0, -0.0004, 0.0, 0.0, 0.0];
+    let decision = filter().tick(&state, &nominal);
+    assert!(
+        decision.fallback.is_none(),
+        "fell back: {:?}",
+        decision.fallback
+    );
+    assert!(decision.command().is_some());
+    assert!(
+        report(&decision, ConstraintKind::IntoTissue).active,
+        "{:?}",
+        decision.constraints
+    );
+}
