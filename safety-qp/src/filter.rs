@@ -264,6 +264,8 @@ impl SafetyFilter {
     /// margin left is within that error, the QP is solved again with the row tightened by `e`
     /// (at most [`SURFACE_RESOLVES`] times): the step the verifier then checks keeps the margin
     /// the barrier meant, instead of being refused for a fraction of a millimetre of curvature.
+    /// Likewise a step that starts beyond the near distance but ends within it is solved again
+    /// with the near-skin rows (one of those re-solves), as the verifier checks both ends.
     fn project_step(
         &mut self,
         state: &FilterState,
