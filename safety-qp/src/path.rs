@@ -728,8 +728,7 @@ impl PathBuilder<'_> {
                         .plus_constant(inv[3 + i] * from_start[i])
                 })
             };
-            let translation_gain = (inv[0].powi(2) + inv[1].powi(2) + inv[2].powi(2)).sqrt();
-            let rotation_gain = (inv[3].powi(2) + inv[4].powi(2) + inv[5].powi(2)).sqrt();
+            let (translation_gain, rotation_gain) = joint_gains(&inv);
             let reach = (translation_gain * self.free_step_mm() + rotation_gain * w_dt) / MM;
             let sure = (translation_gain * self.sure_step_mm()
                 + rotation_gain * self.sure_turn_mrad())
@@ -779,8 +778,7 @@ impl PathBuilder<'_> {
         let alpha_dt2 = l.acceleration.angular_rad_s2 * s.dt * s.dt * MM;
         for joint in 0..6 {
             let inv = s.jacobian_inverse.row(joint);
-            let translation_gain = (inv[0].powi(2) + inv[1].powi(2) + inv[2].powi(2)).sqrt();
-            let rotation_gain = (inv[3].powi(2) + inv[4].powi(2) + inv[5].powi(2)).sqrt();
+            let (translation_gain, rotation_gain) = joint_gains(&inv);
             let per_step = translation_gain * a_dt2 + rotation_gain * alpha_dt2;
             let previous = self.joint_step(joint, 0).constant.abs();
             let bound = limit.max(previous - 0.5 * k as f64 * per_step) - TIGHTEN;
@@ -798,6 +796,15 @@ impl PathBuilder<'_> {
             }
         }
     }
+}
+
+/// How much one row of `J⁻¹` turns its joint per unit of translation and per unit of rotation
+/// at most: the norms of its translation and rotation halves (Cauchy-Schwarz).
+fn joint_gains(inv: &impl std::ops::Index<usize, Output = f64>) -> (f64, f64) {
+    (
+        (inv[0].powi(2) + inv[1].powi(2) + inv[2].powi(2)).sqrt(),
+        (inv[3].powi(2) + inv[4].powi(2) + inv[5].powi(2)).sqrt(),
+    )
 }
 
 /// The bound on a motion that must brake to rest, at step k: `max(ε, previous - k per_step / 2)`

@@ -99,6 +99,15 @@ impl<J: Send + 'static, R: Send + 'static> Offload<J, R> {
         }
     }
 
+    /// The answer: waited for up to `wait` of wall time where given (lock-step), else taken
+    /// only if it has arrived (real time).
+    pub fn take(&mut self, wait: Option<Duration>) -> Result<Option<Done<R>>, OffloadError> {
+        match wait {
+            Some(timeout) => self.wait(timeout),
+            None => self.try_take(),
+        }
+    }
+
     /// Waits up to `timeout` of wall time for the answer (lock-step).
     pub fn wait(&mut self, timeout: Duration) -> Result<Option<Done<R>>, OffloadError> {
         match self.done.recv_timeout(timeout) {

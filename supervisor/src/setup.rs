@@ -220,7 +220,7 @@ pub fn prepare(
             live_view,
             chunk_qp_delay: options
                 .slow_chunk_qp_s
-                .map(std::time::Duration::from_secs_f64),
+                .and_then(|s| std::time::Duration::try_from_secs_f64(s).ok()),
             config,
         },
     })

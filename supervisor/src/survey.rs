@@ -179,26 +179,22 @@ impl LocalFit {
         (self.origin + self.frame * Vector3::new(u, v, w)).z
     }
 
-    fn normal_at(&self, x: f64, y: f64) -> Vector3<f64> {
+    /// The unit normal (base frame) at the surface point over `(x, y)`, and
+    /// [`SLOPE_SIGMAS`] standard deviations of the local slope there: one point found, both
+    /// read from it.
+    fn normal_and_error_at(&self, x: f64, y: f64) -> (Vector3<f64>, f64) {
         let (u, v) = self.local_at(x, y);
         let (gu, gv) = slope_rows(u, v);
-        self.frame
+        let normal = self.frame
             * Vector3::new(
                 -gu.dot(&self.coefficients),
                 -gv.dot(&self.coefficients),
                 1.0,
             )
-            .normalize()
-    }
-
-    /// [`SLOPE_SIGMAS`] standard deviations of the local slope at the surface point over
-    /// `(x, y)`.
-    fn slope_error_at(&self, x: f64, y: f64) -> f64 {
-        let (u, v) = self.local_at(x, y);
-        let (gu, gv) = slope_rows(u, v);
+            .normalize();
         let variance =
             (gu.transpose() * self.covariance * gu)[0] + (gv.transpose() * self.covariance * gv)[0];
-        SLOPE_SIGMAS * variance.max(0.0).sqrt()
+        (normal, SLOPE_SIGMAS * variance.max(0.0).sqrt())
     }
 }
 
@@ -342,13 +338,14 @@ fn local_fit(points: &[[f64; 3]], x: f64, y: f64, depth_noise_m: f64) -> Option<
     // A horizontal step of length d moves the point on the skin by at most d / n_z (n_z the
     // normal's vertical component there), and a step along the skin is no shorter in the
     // fit's plane, so the turn per metre of horizontal travel is at most the fit's own over n_z.
-    let up = fit.normal_at(x, y).z;
+    let (normal, slope_error) = fit.normal_and_error_at(x, y);
+    let up = normal.z;
     let turn_rate = turn_rate_rad_per_m(&c) / up;
     if !turn_rate.is_finite() || turn_rate > MAX_TURN_RATE_RAD_PER_M {
         return None;
     }
     fit.turn_rate_rad_per_m = turn_rate;
-    let usable = up > 0.0 && fit.slope_error_at(x, y).is_finite();
+    let usable = up > 0.0 && slope_error.is_finite();
     usable.then_some(fit)
 }
 
@@ -370,22 +367,21 @@ impl NormalMap {
                     local_fit(&near, x, y, budget.depth_noise_m)
                 })
                 .collect();
-            let best = here
-                .iter()
-                .min_by(|a, b| a.slope_error_at(x, y).total_cmp(&b.slope_error_at(x, y)))
-                .copied();
+            let estimates: Vec<(Vector3<f64>, f64)> =
+                here.iter().map(|f| f.normal_and_error_at(x, y)).collect();
+            let best = (0..here.len()).min_by(|&a, &b| estimates[a].1.total_cmp(&estimates[b].1));
             // Two views of one cell, taken at different instants and from different cameras:
             // each cap carries its own calibration and breathing terms.
             let consistent = best.is_none_or(|best| {
-                here.iter().all(|other| {
-                    best.normal_at(x, y).angle(&other.normal_at(x, y))
-                        <= best.slope_error_at(x, y) + other.slope_error_at(x, y) + 2.0 * fixed_rad
+                let (normal, error) = estimates[best];
+                estimates.iter().all(|(other, other_error)| {
+                    normal.angle(other) <= error + other_error + 2.0 * fixed_rad
                 })
             });
             if !consistent {
                 inconsistent_cells += 1;
             }
-            cells.push(best.filter(|_| consistent));
+            cells.push(best.filter(|_| consistent).map(|best| here[best]));
         }
         let turn_rates = (0..nx * ny)
             .map(|index| {
@@ -414,9 +410,10 @@ impl NormalMap {
     pub fn at(&self, x: f64, y: f64) -> Option<CellNormal> {
         let index = self.region.cell_of(x, y)?;
         let fit = self.cells[index].as_ref()?;
+        let (normal, slope_error) = fit.normal_and_error_at(x, y);
         Some(CellNormal {
-            normal: fit.normal_at(x, y),
-            error_rad: fit.slope_error_at(x, y) + self.fixed_rad,
+            normal,
+            error_rad: slope_error + self.fixed_rad,
             turn_rate_rad_per_m: self.turn_rates[index],
             points: fit.points,
         })

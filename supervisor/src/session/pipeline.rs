@@ -17,7 +17,9 @@ pub(super) struct ChunkInQp {
     submitted_robot_s: f64,
     digests: BTreeMap<String, String>,
     raw_actions: Vec<Vec<f64>>,
-    request: FilterRequest,
+    /// The state and the rows the chunk QP was given.
+    state: FilterState,
+    upcoming: Vec<Pose>,
 }
 
 impl Run {
@@ -112,6 +114,13 @@ impl Run {
         }
     }
 
+    /// How long to wait for a thread's answer: in lock-step up to `policy.lock_step_wait_s` of
+    /// wall time, in real time not at all.
+    fn answer_wait(&self) -> Option<Duration> {
+        self.lock_step
+            .then(|| Duration::from_secs_f64(self.config.policy.lock_step_wait_s))
+    }
+
     /// Validates and converts a chunk and hands its rows still to come to the chunk QP.
     fn accept_chunk(&mut self, chunk: ActionChunk, r: &Reading) {
         self.report.chunks += 1;
@@ -151,13 +160,7 @@ impl Run {
             return self.refuse_chunk(refused("every row's tick has passed".into()));
         }
         let state = self.filter_state(r, &commanded, &previous);
-        let request = FilterRequest {
-            state: state.clone(),
-            limits: self.limits.clone(),
-            settings: self.settings.clone(),
-            nominal: Nominal::Chunk(upcoming.clone()),
-        };
-        if let Err(e) = self.chunk_qp.submit((state, upcoming)) {
+        if let Err(e) = self.chunk_qp.submit((state.clone(), upcoming.clone())) {
             self.fault("filter", "chunk_qp", e.to_string());
             return;
         }
@@ -169,7 +172,8 @@ impl Run {
             submitted_robot_s: r.robot.timestamp_s,
             digests,
             raw_actions,
-            request,
+            state,
+            upcoming,
         });
         if self.lock_step {
             self.collect_chunk_qp(r);
@@ -184,13 +188,7 @@ impl Run {
             return;
         };
         let deadline_s = self.limits.timing.chunk_deadline_s;
-        let done = if self.lock_step {
-            self.chunk_qp
-                .wait(Duration::from_secs_f64(self.config.policy.lock_step_wait_s))
-        } else {
-            self.chunk_qp.try_take()
-        };
-        let decision = match done {
+        let decision = match self.chunk_qp.take(self.answer_wait()) {
             Ok(Some(done)) => {
                 self.samples.chunk_filter.push(done.wall_s);
                 done.result
@@ -217,42 +215,37 @@ impl Run {
         let Some(in_qp) = self.chunk_in_qp.take() else {
             return;
         };
-        let Nominal::Chunk(upcoming) = &in_qp.request.nominal else {
-            return;
-        };
-        let request_json = serde_json::to_value(&in_qp.request).unwrap_or_default();
-        let decision_json = serde_json::to_value(&decision).unwrap_or_default();
-        let filtered: Vec<Isometry3<f64>> = match (&decision.filtered, &decision.nominal_rejected) {
-            (Some(f), None) => f.iter().map(Pose::to_isometry).collect(),
-            (_, Some(why)) => {
-                let why = format!("chunk QP: {why}");
-                return self.refuse_chunk(ChunkRecord {
-                    chunk_index: in_qp.index,
-                    obs_tick: in_qp.observation_tick,
-                    robot_time_ns: in_qp.robot_time_ns,
-                    observation_digests: in_qp.digests,
-                    raw_actions: in_qp.raw_actions,
-                    request: request_json,
-                    decision: decision_json,
-                    accepted: false,
-                    rejection: Some(why),
-                });
-            }
+        let filtered: Vec<Isometry3<f64>> = match &decision.filtered {
+            Some(f) => f.iter().map(Pose::to_isometry).collect(),
             // The chunk QP could not solve: the tick QP still filters every step.
-            (None, None) => upcoming.iter().map(Pose::to_isometry).collect(),
+            None => in_qp.upcoming.iter().map(Pose::to_isometry).collect(),
         };
-        self.refused_in_a_row = 0;
-        self.log(ChunkRecord {
+        let rejection = decision
+            .nominal_rejected
+            .as_ref()
+            .map(|why| format!("chunk QP: {why}"));
+        let request = FilterRequest {
+            state: in_qp.state,
+            limits: self.limits.clone(),
+            settings: self.settings.clone(),
+            nominal: Nominal::Chunk(in_qp.upcoming),
+        };
+        let record = ChunkRecord {
             chunk_index: in_qp.index,
             obs_tick: in_qp.observation_tick,
             robot_time_ns: in_qp.robot_time_ns,
             observation_digests: in_qp.digests,
             raw_actions: in_qp.raw_actions,
-            request: request_json,
-            decision: decision_json,
-            accepted: true,
-            rejection: None,
-        });
+            request: serde_json::to_value(&request).unwrap_or_default(),
+            decision: serde_json::to_value(&decision).unwrap_or_default(),
+            accepted: rejection.is_none(),
+            rejection,
+        };
+        if !record.accepted {
+            return self.refuse_chunk(record);
+        }
+        self.refused_in_a_row = 0;
+        self.log(record);
         self.plan.merge(in_qp.first_tick, &filtered, self.tick);
         self.chunk_arrived_s = Some(r.robot.timestamp_s);
     }
@@ -317,13 +310,7 @@ impl Run {
         let Some((tick, robot)) = self.capturing.clone() else {
             return;
         };
-        let done = if self.lock_step {
-            self.capture
-                .wait(Duration::from_secs_f64(self.config.policy.lock_step_wait_s))
-        } else {
-            self.capture.try_take()
-        };
-        match done {
+        match self.capture.take(self.answer_wait()) {
             Ok(Some(done)) => {
                 self.capturing = None;
                 self.samples.capture.push(done.wall_s);
