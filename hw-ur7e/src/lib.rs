@@ -20,6 +20,8 @@ pub mod dashboard;
 pub mod driver;
 #[cfg(test)]
 mod driver_tests;
+#[cfg(test)]
+mod driver_timing_tests;
 mod environment;
 pub mod geometry;
 pub mod kinematics;

@@ -7,12 +7,15 @@
 //! filtered approach, contact, the scan with the policy in the loop, hold, retract, done, and from
 //! anywhere a fault that stops the arm and waits for the operator.
 //!
-//! Modules: [`config`] (the session TOML), [`registration`] (body surface from a depth image),
-//! [`chunks`] (chunk scheduling and blending), [`inference`] (the policy thread), [`live_view`] (streaming to a Rerun viewer), [`sensors`]
+//! Modules: [`config`] (the session TOML), [`registration`] (body surface from depth images),
+//! [`survey`] (the pre-scan survey and the skin-normal confidence map), [`chunks`] (chunk
+//! scheduling and blending), [`inference`] (the policy thread), [`offload`] (the chunk QP's and
+//! the image capture's threads), [`live_view`] (streaming to a Rerun viewer), [`sensors`]
 //! (cameras and ultrasound; the virtual patient in simulation), [`state`] (states and
 //! transitions), [`operator`] (console and scripted operators), [`motion`] (scripted steps),
-//! [`scene`] (the simulated scene), [`session`] (the tick loop), [`setup`] (building a session
-//! from its config), [`evaluation`] (the paper's protocol over many sessions).
+//! [`scene`] (the simulated scene), [`session`] (the state machine and the tick loop), [`setup`]
+//! (building a session from its config), [`evaluation`] (the paper's protocol over many
+//! sessions).
 //!
 //! This crate must never send the arm anything but a `safety_qp::VerifiedCommand` (the driver's
 //! motion API takes nothing else), never keep moving when the audit log refuses a record, and

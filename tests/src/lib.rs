@@ -145,13 +145,18 @@ pub fn run_monitored_with(
         });
         let report = supervisor::session::run(prepared.parts).map_err(|e| e.to_string());
         done.store(true, Ordering::Relaxed);
-        (report, monitor.join().unwrap_or_default())
+        // A monitor that panicked measured nothing: the run fails rather than passing on
+        // empty peaks.
+        let world = monitor
+            .join()
+            .map_err(|_| "the twin monitor thread panicked".to_string());
+        (report, world)
     });
     twin.shutdown();
     Ok(Monitored {
         report: report?,
         audit_path,
-        world,
+        world: world?,
     })
 }
 
