@@ -277,7 +277,7 @@ const TOP_SURFACE_NOISE_M: f64 = 0.001;
 /// Nothing but the (masked) arm is above the skin of a patient lying on a bed, so in each
 /// column the skin is the highest surface. A view past the edge of the body also sees the bed
 /// under an overhanging flank, in the same columns as the skin and tens of millimetres below
-/// it. A point is compared with the highest point of the 3 x 3 [`TOP_SURFACE_BIN_M`] columns
+/// it. A point is compared with the highest point of the 3 x 3 columns (2 mm, `TOP_SURFACE_BIN_M`)
 /// around its own (one column alone may hold only bed points where the skin is sampled
 /// sparsely). Skin whose normal has vertical component `u` rises at most `sqrt(1 - u²) / u`
 /// per metre of horizontal travel, and two points of that block lie at most `3 sqrt(2)` bins

@@ -533,7 +533,7 @@ impl SkinModel {
 
     /// The normal estimate where the probe axis of `pose` meets the registered skin (below
     /// the probe where it does not): the confidence map's normal with its bound, grown by
-    /// the normal's turn rate over [`AXIS_HIT_OFFSET_M`]; where the cell has no estimate, the fit's own
+    /// the normal's turn rate over `AXIS_HIT_OFFSET_M` (5 mm); where the cell has no estimate, the fit's own
     /// normal with an unknown bound (the tilt limit then allows no tilting there).
     pub fn estimate(&self, pose: &Isometry3<f64>) -> NormalEstimate {
         let point = self.axis_hit(pose);
