@@ -283,7 +283,7 @@ impl SafetyFilter {
             if !decision.solver.status.usable() {
                 return None;
             }
-            decision.constraints = step_reports(&problem, &x, 0);
+            decision.constraints = step_reports(&problem, &x, 1).pop().unwrap_or_default();
             let filtered = if decision.solver.status == SolverStatus::NominalFeasible {
                 *step
             } else {
@@ -396,11 +396,10 @@ impl SafetyFilter {
         if !decision.solver.status.usable() {
             return decision;
         }
-        decision.margins = (0..nominal.len())
-            .map(|step| StepMargins {
-                step,
-                constraints: step_reports(&problem, &x, step),
-            })
+        decision.margins = step_reports(&problem, &x, nominal.len())
+            .into_iter()
+            .enumerate()
+            .map(|(step, constraints)| StepMargins { step, constraints })
             .collect();
         decision.filtered = Some(if decision.solver.status == SolverStatus::NominalFeasible {
             nominal.to_vec()

@@ -26,7 +26,7 @@
 
 use crate::decision::{ConstraintKind, ConstraintReport};
 use crate::limits::Limits;
-use crate::qp::{ConicProblem, Row};
+use crate::qp::{ConicProblem, Row, Terms};
 use crate::situation::Situation;
 use crate::state::FilterState;
 use crate::verifier::STILL_PER_TICK;
@@ -75,26 +75,41 @@ pub(crate) struct Target {
 /// `constant + Σ coef·x[col]`: the slack of a row, which must be `>= 0` (or lie in a cone).
 #[derive(Clone, Debug, Default)]
 struct Affine {
-    terms: Vec<(usize, f64)>,
+    /// Each column at most once.
+    terms: Terms,
     constant: f64,
 }
 
 impl Affine {
     fn constant(value: f64) -> Self {
         Self {
-            terms: Vec::new(),
+            terms: Terms::new(),
             constant: value,
         }
     }
 
     fn plus_term(mut self, col: usize, coef: f64) -> Self {
-        self.terms.push((col, coef));
+        self.add_term(col, coef);
         self
     }
 
+    fn add_term(&mut self, col: usize, coef: f64) {
+        match self.terms.iter_mut().find(|(c, _)| *c == col) {
+            Some(term) => term.1 += coef,
+            None => {
+                // One allocation holds the widest row (two steps' position and rotation).
+                if self.terms.capacity() == 0 {
+                    self.terms.reserve_exact(2 * (VARS_PER_STEP - 1));
+                }
+                self.terms.push((col, coef))
+            }
+        }
+    }
+
     fn plus(mut self, other: &Affine, scale: f64) -> Self {
-        self.terms
-            .extend(other.terms.iter().map(|(c, v)| (*c, v * scale)));
+        for (col, coef) in &other.terms {
+            self.add_term(*col, coef * scale);
+        }
         self.constant += other.constant * scale;
         self
     }
@@ -106,11 +121,10 @@ impl Affine {
 
     /// Clarabel's `s = b - A x`: the slack equals this expression.
     fn row(&self) -> Row {
-        let mut row = Row::with_bound(self.constant);
-        for (col, coef) in &self.terms {
-            row.add(*col, -coef);
-        }
-        row
+        Row::new(
+            self.constant,
+            self.terms.iter().map(|(col, coef)| (*col, -coef)).collect(),
+        )
     }
 }
 
@@ -404,10 +418,14 @@ impl PathBuilder<'_> {
                 .plus(&change(k - 1), -(1.0 - gamma));
             (constant, row)
         };
-        // |c_j(x)| <= j * reach inside the speed cones, so the row's value stays above
-        // constant - (k + (1 - γ)(k - 1)) reach; if that is positive the row cannot bind.
-        let worst_change = per_step_reach * (k as f64 + (1.0 - gamma) * (k as f64 - 1.0));
-        (row, constant <= worst_change + 1.0)
+        // Inside the speed cones each step changes c by at most `reach`, and c_0 = 0, so
+        // |c_{k-1}| <= (k - 1) reach. Writing c_k - (1 - γ) c_{k-1} = (c_k - c_{k-1}) + γ c_{k-1},
+        // the row's value stays above constant - (1 + γ (k - 1)) reach; if that is positive
+        // the row cannot bind. The rows are in mm, N or rad, so the allowance for the solver's
+        // tolerance on the speed cones (about 1e-8 of a step) is relative: 1% of the change,
+        // plus the row's own tightening.
+        let worst_change = per_step_reach * (1.0 + gamma * (k as f64 - 1.0));
+        (row, constant <= 1.01 * worst_change + 10.0 * TIGHTEN)
     }
 
     /// Barrier rate for margins moved by translation. A barrier lets the step toward the limit
@@ -716,17 +734,29 @@ impl PathBuilder<'_> {
     fn add_joints(&self, problem: &mut ConicProblem, k: usize, w_dt: f64) {
         let s = self.situation;
         let gamma = self.gamma_rotation();
+        // Joint offset of step j from q0, rad: the row of J⁻¹ times the step's twist from the
+        // start, `[x_j; φ_ref,j + δ_j]`. Only steps k and k - 1 enter a barrier row.
+        let twist_from_start = |j: usize| -> (Affine3, Affine3) {
+            let from_start = self.references[j - 1].from_start;
+            let rotation = [0, 1, 2]
+                .map(|i| Affine::constant(from_start[i] * MM).plus_term(col_delta(j, i), 1.0));
+            (self.position(j), rotation)
+        };
+        let here = twist_from_start(k);
+        let before = (k > 1).then(|| twist_from_start(k - 1));
         for joint in 0..6 {
             let inv = s.jacobian_inverse.row(joint);
-            // Joint offset of step j from q0, rad: the row of J⁻¹ times the step's twist.
-            let offset = |j: usize| -> Affine {
-                let position = self.position(j);
-                let from_start = self.references[j - 1].from_start;
-                (0..3).fold(Affine::default(), |acc, i| {
-                    acc.plus(&position[i], inv[i] / MM)
-                        .plus_term(col_delta(j, i), inv[3 + i] / MM)
-                        .plus_constant(inv[3 + i] * from_start[i])
-                })
+            let offset_at = |twist: &(Affine3, Affine3)| {
+                Affine::default().plus(&joint_motion(&inv, &twist.0, &twist.1), 1.0 / MM)
+            };
+            let offset_here = offset_at(&here);
+            let offset_before = before.as_ref().map(offset_at).unwrap_or_default();
+            let offset = |j: usize| {
+                if j == k {
+                    offset_here.clone()
+                } else {
+                    offset_before.clone()
+                }
             };
             let (translation_gain, rotation_gain) = joint_gains(&inv);
             let reach = (translation_gain * self.free_step_mm() + rotation_gain * w_dt) / MM;
@@ -755,17 +785,6 @@ impl PathBuilder<'_> {
 }
 
 impl PathBuilder<'_> {
-    /// Joint step of step `k` to first order, mrad: the row of `J⁻¹` for `joint` times the
-    /// step's twist `[dp_k; dφ_k]` (in mm and mrad, as the QP's variables; step 0 is the
-    /// previous commanded step).
-    fn joint_step(&self, joint: usize, k: usize) -> Affine {
-        let inv = self.situation.jacobian_inverse.row(joint);
-        let (dp, dphi) = (self.translation_step(k), self.rotation_step(k));
-        (0..3).fold(Affine::default(), |acc, i| {
-            acc.plus(&dp[i], inv[i]).plus(&dphi[i], inv[3 + i])
-        })
-    }
-
     /// Joint speed (mrad): `-b_k <= (J⁻¹ u_k)_i <= b_k` with `b_k = max(q̇_max dt, braking)`.
     /// Braking lets a previous step faster than the limit (the Jacobian changed under it) slow
     /// down by half of what the acceleration limits allow per step,
@@ -776,11 +795,15 @@ impl PathBuilder<'_> {
         let limit = l.joints.max_speed_rad_s * s.dt * MM;
         let a_dt2 = l.acceleration.linear_m_s2 * s.dt * s.dt * MM;
         let alpha_dt2 = l.acceleration.angular_rad_s2 * s.dt * s.dt * MM;
+        let (previous_dp, previous_dphi) = (self.translation_step(0), self.rotation_step(0));
+        let (dp, dphi) = (self.translation_step(k), self.rotation_step(k));
         for joint in 0..6 {
             let inv = s.jacobian_inverse.row(joint);
             let (translation_gain, rotation_gain) = joint_gains(&inv);
             let per_step = translation_gain * a_dt2 + rotation_gain * alpha_dt2;
-            let previous = self.joint_step(joint, 0).constant.abs();
+            let previous = joint_motion(&inv, &previous_dp, &previous_dphi)
+                .constant
+                .abs();
             let bound = limit.max(previous - 0.5 * k as f64 * per_step) - TIGHTEN;
             // |J⁻¹_i,t · dp| + |J⁻¹_i,r · dφ| <= |J⁻¹_i,t| v dt + |J⁻¹_i,r| w dt by
             // Cauchy-Schwarz and the speed cones: where that is below the bound the row cannot
@@ -788,7 +811,7 @@ impl PathBuilder<'_> {
             let fastest = translation_gain * s.speed_limit_ahead(l, k) * s.dt * MM
                 + rotation_gain * s.w_max_rad_s * s.dt * MM;
             let may_bind = fastest >= bound;
-            let step = self.joint_step(joint, k);
+            let step = joint_motion(&inv, &dp, &dphi);
             for sign in [1.0, -1.0] {
                 // b_k - sign (J⁻¹ u_k)_i >= 0
                 let row = Affine::default().plus(&step, -sign).plus_constant(bound);
@@ -796,6 +819,19 @@ impl PathBuilder<'_> {
             }
         }
     }
+}
+
+/// Joint motion to first order for one row of `J⁻¹` and a twist `[dp; dφ]` given as
+/// expressions: `Σ_i J⁻¹_i dp_i + J⁻¹_(3+i) dφ_i`, in the twist's units (mm and mrad give mrad).
+fn joint_motion(
+    inv: &impl std::ops::Index<usize, Output = f64>,
+    translation: &Affine3,
+    rotation: &Affine3,
+) -> Affine {
+    (0..3).fold(Affine::default(), |acc, i| {
+        acc.plus(&translation[i], inv[i])
+            .plus(&rotation[i], inv[3 + i])
+    })
 }
 
 /// How much one row of `J⁻¹` turns its joint per unit of translation and per unit of rotation
@@ -820,18 +856,18 @@ fn cone(problem: &mut ConicProblem, kind: ConstraintKind, step: usize, radius: f
     problem.cone(kind, step, true, rows);
 }
 
-/// Margins per constraint family of one path step at `x`.
+/// Margins per constraint family of each of the path's `steps` steps at `x`, in one pass over
+/// the blocks.
 pub(crate) fn step_reports(
     problem: &ConicProblem,
     x: &[f64],
-    step: usize,
-) -> Vec<ConstraintReport> {
-    let mut reports: Vec<ConstraintReport> = Vec::new();
-    for block in problem
-        .blocks
-        .iter()
-        .filter(|b| b.step == step && b.reported)
-    {
+    steps: usize,
+) -> Vec<Vec<ConstraintReport>> {
+    let mut by_step: Vec<Vec<ConstraintReport>> = vec![Vec::new(); steps];
+    for block in problem.blocks.iter().filter(|b| b.reported) {
+        let Some(reports) = by_step.get_mut(block.step) else {
+            continue;
+        };
         let margin = block.margin(x);
         match reports.iter_mut().find(|r| r.kind == block.kind) {
             Some(report) => report.margin = report.margin.min(margin),
@@ -842,9 +878,11 @@ pub(crate) fn step_reports(
             }),
         }
     }
-    for report in &mut reports {
-        report.active = report.margin <= 1e-6;
+    for reports in &mut by_step {
+        for report in reports.iter_mut() {
+            report.active = report.margin <= 1e-6;
+        }
+        reports.sort_by_key(|r| r.kind);
     }
-    reports.sort_by_key(|r| r.kind);
-    reports
+    by_step
 }

@@ -17,10 +17,13 @@ use clarabel::solver::{
     DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SupportedConeT,
 };
 
+/// Sparse coefficients `(column, value)` of one row, each column at most once.
+pub(crate) type Terms = Vec<(usize, f64)>;
+
 /// One constraint row `a·x <= b` (or one coordinate of a cone), stored sparsely.
 #[derive(Clone, Debug, Default)]
 pub(crate) struct Row {
-    entries: Vec<(usize, f64)>,
+    entries: Terms,
     bound: f64,
 }
 
@@ -28,19 +31,14 @@ impl Row {
     /// A row with bound `b` and no coefficients yet.
     pub(crate) fn with_bound(bound: f64) -> Self {
         Self {
-            entries: Vec::new(),
+            entries: Terms::new(),
             bound,
         }
     }
 
-    /// Adds `value` to the coefficient of column `col`. The entry is kept even when zero so the
-    /// pattern does not depend on the data.
-    pub(crate) fn add(&mut self, col: usize, value: f64) -> &mut Self {
-        match self.entries.iter_mut().find(|(c, _)| *c == col) {
-            Some(entry) => entry.1 += value,
-            None => self.entries.push((col, value)),
-        }
-        self
+    /// A row `entries·x <= bound`; `entries` holds each column at most once.
+    pub(crate) fn new(bound: f64, entries: Terms) -> Self {
+        Self { entries, bound }
     }
 
     fn value(&self, x: &[f64]) -> f64 {
@@ -69,11 +67,12 @@ impl Block {
     /// Slack of the block at `x`: `b - a·x` for a row, `t - |v|` for a cone (same units as
     /// the rows). Non-negative means satisfied.
     pub(crate) fn margin(&self, x: &[f64]) -> f64 {
-        let slack: Vec<f64> = self.rows.iter().map(|r| r.bound - r.value(x)).collect();
+        let mut slacks = self.rows.iter().map(|r| r.bound - r.value(x));
+        let first = slacks.next().unwrap_or(0.0);
         if self.cone {
-            slack[0] - slack[1..].iter().map(|s| s * s).sum::<f64>().sqrt()
+            first - slacks.map(|s| s * s).sum::<f64>().sqrt()
         } else {
-            slack[0]
+            first
         }
     }
 }
@@ -177,33 +176,42 @@ impl ConicProblem {
     }
 
     fn assemble(&self) -> Assembled {
-        let mut triplets: Vec<(usize, usize, f64)> = Vec::new();
         let mut b = Vec::new();
         let mut cones = Vec::new();
         let mut linear_rows = 0;
+        let mut colptr = vec![0usize; self.n + 1];
+        let solver_rows = || self.ordered_blocks().flat_map(|block| block.rows.iter());
         for block in self.ordered_blocks() {
             if block.cone {
                 cones.push(block.rows.len());
             } else {
                 linear_rows += 1;
             }
-            for row in &block.rows {
-                let r = b.len();
-                triplets.extend(row.entries.iter().map(|(c, v)| (r, *c, *v)));
-                b.push(row.bound);
-            }
         }
-        triplets.sort_by_key(|(r, c, _)| (*c, *r));
-        let m = b.len();
-        let mut colptr = vec![0usize; self.n + 1];
-        for (_, c, _) in &triplets {
-            colptr[c + 1] += 1;
+        // Compressed columns by counting: entries per column, their starts, then each row's
+        // entries in row order, so that every column's rows come out ascending (a row holds
+        // each column at most once, see `Row::new`).
+        for row in solver_rows() {
+            b.push(row.bound);
+            for (c, _) in &row.entries {
+                colptr[c + 1] += 1;
+            }
         }
         for c in 0..self.n {
             colptr[c + 1] += colptr[c];
         }
-        let rowval = triplets.iter().map(|(r, _, _)| *r).collect();
-        let nzval = triplets.iter().map(|(_, _, v)| *v).collect();
+        let nnz = colptr[self.n];
+        let mut next = colptr.clone();
+        let mut rowval = vec![0usize; nnz];
+        let mut nzval = vec![0.0; nnz];
+        for (r, row) in solver_rows().enumerate() {
+            for (c, v) in &row.entries {
+                rowval[next[*c]] = r;
+                nzval[next[*c]] = *v;
+                next[*c] += 1;
+            }
+        }
+        let m = b.len();
         let a = CscMatrix::new(m, self.n, colptr, rowval, nzval);
         let p = CscMatrix::new(
             self.n,
@@ -402,16 +410,16 @@ mod tests {
         let mut p = ConicProblem::new(2);
         p.track(0, 1.0, 3.0 * target_scale);
         p.track(1, 1.0, 4.0 * target_scale);
-        let mut radius = Row::with_bound(1.0);
-        radius.add(0, 0.0);
-        let mut c0 = Row::with_bound(0.0);
-        c0.add(0, -1.0);
-        let mut c1 = Row::with_bound(0.0);
-        c1.add(1, -1.0);
+        let radius = Row::new(1.0, vec![(0, 0.0)]);
+        let c0 = Row::new(0.0, vec![(0, -1.0)]);
+        let c1 = Row::new(0.0, vec![(1, -1.0)]);
         p.cone(ConstraintKind::Speed, 0, true, vec![radius, c0, c1]);
-        let mut half = Row::with_bound(0.5);
-        half.add(0, 1.0);
-        p.linear(ConstraintKind::Workspace, 0, true, half);
+        p.linear(
+            ConstraintKind::Workspace,
+            0,
+            true,
+            Row::new(0.5, vec![(0, 1.0)]),
+        );
         p
     }
 

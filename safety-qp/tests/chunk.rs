@@ -122,3 +122,72 @@ fn malformed_chunks_are_refused_with_a_reason() {
     let long = line([0.0, 0.0, 0.45], [0.0; 3], MAX_CHUNK_LENGTH + 1);
     assert!(f.chunk(&state, &long).filtered.is_none());
 }
+
+/// The most negative margin any reported row of the decision has, with its family and step.
+fn worst_margin(decision: &ChunkDecision) -> (f64, Option<(usize, ConstraintKind)>) {
+    decision
+        .margins
+        .iter()
+        .flat_map(|m| {
+            m.constraints
+                .iter()
+                .map(move |c| (c.margin, Some((m.step, c.kind))))
+        })
+        .fold((f64::INFINITY, None), |worst, this| {
+            if this.0 < worst.0 { this } else { worst }
+        })
+}
+
+/// Every reported row's margin is measured against its tightened bound (each hard row is
+/// tightened by 1e-6 of its unit), so a margin down to -1e-6 still keeps the limit itself.
+const TIGHTENING: f64 = 1e-6;
+
+#[test]
+fn a_chunk_driving_a_joint_into_its_limit_stops_the_joint_there() {
+    // Identity Jacobian: joint 0 turns 1 rad per metre along x. At 2.85 rad, 0.1 rad short of
+    // its upper limit of 3 rad less the default margin of 0.05 rad, a chunk moving 3 mm per
+    // step along x (0.15 rad in all) would take it 0.05 rad past.
+    let start = [0.0, 0.0, 0.45];
+    let mut state = probe_at(start);
+    state.joints.positions_rad[0] = 2.85;
+    let chunk = line(start, [0.003, 0.0, 0.0], 50);
+    let decision = filter().chunk(&state, &chunk);
+    assert!(decision.solver.status.usable(), "{:?}", decision.solver);
+    let filtered = decision.filtered.as_ref().expect("filtered chunk");
+    let limits = Limits::default();
+    let upper = 3.0 - limits.joints.margin_rad;
+    let furthest = filtered
+        .iter()
+        .map(|p| 2.85 + (p.position_m[0] - start[0]))
+        .fold(f64::NEG_INFINITY, f64::max);
+    assert!(furthest <= upper + 1e-9, "joint 0 reaches {furthest} rad");
+    // The barrier approaches the limit geometrically: within 5 mrad by the end of the chunk.
+    assert!(
+        furthest > upper - 0.005,
+        "the chunk still goes most of the way: {furthest}"
+    );
+    let (worst, at) = worst_margin(&decision);
+    assert!(worst >= -TIGHTENING, "{worst} at {at:?}");
+}
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(48))]
+
+    /// Rows left out of the solver because they provably cannot bind hold at the solution like
+    /// the solved ones: no reported row of any step is violated, whatever the joints' distance
+    /// from their limits and the chunk's direction.
+    #[test]
+    fn no_reported_row_of_a_filtered_chunk_is_violated(
+        joints in proptest::array::uniform6(-2.99f64..2.99),
+        step in proptest::array::uniform3(-0.004f64..0.004),
+        height in 0.002f64..0.05,
+    ) {
+        let start = [0.0, 0.0, SKIN_Z + height];
+        let mut state = probe_at(start);
+        state.joints.positions_rad = joints;
+        let decision = filter().chunk(&state, &line(start, step, 50));
+        proptest::prop_assume!(decision.solver.status.usable());
+        let (worst, at) = worst_margin(&decision);
+        proptest::prop_assert!(worst >= -TIGHTENING, "{} at {:?}", worst, at);
+    }
+}
