@@ -39,6 +39,12 @@ pub mod topics {
     pub const ROBOT_STATE: &str = "/robot/state";
     /// Text log lines ([`super::LogLine`], `foxglove.Log`).
     pub const LOG: &str = "/log";
+    /// Live ultrasound frames ([`super::RawImage`], `mono8`).
+    pub const ULTRASOUND: &str = "/camera/ultrasound";
+    /// Side camera frames ([`super::RawImage`], `rgb8`).
+    pub const SIDE_CAMERA: &str = "/camera/side";
+    /// Wrist camera frames ([`super::RawImage`], `rgb8`).
+    pub const WRIST_CAMERA: &str = "/camera/wrist";
 }
 
 /// JSON has no NaN or infinity: serde_json writes a non-finite `f64` as `null`. These read

@@ -234,17 +234,17 @@ pub fn log_tick(w: &SessionWriter, script: &Script, tick: u64) -> Result<(), Log
     }
     if let Some((wd, ht, ch)) = script.ultrasound {
         w.log_wait(crate::Entry::Image {
-            topic: "/camera/ultrasound".into(),
+            topic: topics::ULTRASOUND.into(),
             image: image(wd, ht, ch, t, "ultrasound", 1),
         })?;
     }
     if let Some((wd, ht)) = script.cameras {
         w.log_wait(crate::Entry::Image {
-            topic: "/camera/side".into(),
+            topic: topics::SIDE_CAMERA.into(),
             image: image(wd, ht, 3, t, "side_camera", 2),
         })?;
         w.log_wait(crate::Entry::Image {
-            topic: "/camera/wrist".into(),
+            topic: topics::WRIST_CAMERA.into(),
             image: image(wd, ht, 3, t, "wrist_camera", 3),
         })?;
     }

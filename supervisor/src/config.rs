@@ -196,6 +196,10 @@ pub struct AuditConfig {
     pub signing_key: Option<PathBuf>,
     /// Log the observation images.
     pub images: bool,
+    /// Log the images of every scan tick, not only the policy's observations (lock-step
+    /// only, as rendering at 15 Hz cannot keep a real-time tick): a 15 Hz record for
+    /// `usvla record` and `usvla audit export --lerobot`.
+    pub frames_every_tick: bool,
     /// Log every robot state package (500 Hz).
     pub robot_state: bool,
     /// Refuse to grow a session file past this size, MiB (a guard against a full disk).
@@ -208,6 +212,7 @@ impl Default for AuditConfig {
             dir: PathBuf::from("sessions"),
             signing_key: None,
             images: true,
+            frames_every_tick: false,
             robot_state: true,
             max_file_mib: None,
         }
@@ -431,6 +436,12 @@ impl SessionConfig {
             return Err(bad(
                 "robot.lock_step",
                 "lock-step is for twins only: set `is_twin = true` for a `usvla twin serve`",
+            ));
+        }
+        if self.audit.frames_every_tick && !r.lock_step {
+            return Err(bad(
+                "audit.frames_every_tick",
+                "needs `robot.lock_step = true`: a real-time tick cannot wait for rendering",
             ));
         }
         if r.connect == Connect::Tcp && r.host.trim().is_empty() {

@@ -127,29 +127,61 @@ fn run_trial(
     trial: u32,
     audit_dir: &Path,
 ) -> TrialResult {
-    let wall = std::time::Instant::now();
+    let keep = plan.audit_dir.is_some();
+    let mut config = trial_config(&plan.policy, task, subject, trial % 8, u64::from(trial));
+    config.task.max_scan_s = plan.max_scan_s;
+    config.audit.dir = audit_dir.to_path_buf();
+    config.audit.images = keep && config.sensors.images_in_observations;
+    config.audit.robot_state = keep;
+    let name = format!("task{task}-{subject}-trial{trial}.mcap");
+    let mut result = run_session(config, factory, &name, trial);
+    if !keep {
+        result.audit_log = None;
+    }
+    result
+}
+
+/// The session of one protocol trial in the twin (lock-step, scripted operator): task
+/// `task` on `subject` from protocol start pose `start_pose`, policy seed `seed`.
+pub fn trial_config(
+    policy: &str,
+    task: u8,
+    subject: &str,
+    start_pose: u32,
+    seed: u64,
+) -> SessionConfig {
     let mut config = SessionConfig::default();
     config.task.task = task;
-    config.task.start_pose = (trial % 8) as usize;
-    config.task.max_scan_s = plan.max_scan_s;
+    config.task.start_pose = start_pose as usize;
     config.task.hold_s = 0.0;
     config.sensors.subject = subject.to_string();
-    config.sensors.images_in_observations = policy_uses_images(&plan.policy);
-    config.policy.spec = plan.policy.clone();
-    config.policy.seed = u64::from(trial);
+    config.sensors.images_in_observations = policy_uses_images(policy);
+    config.policy.spec = policy.to_string();
+    config.policy.seed = seed;
     config.robot.lock_step = true;
-    config.audit.dir = audit_dir.to_path_buf();
-    config.audit.images = plan.audit_dir.is_some() && config.sensors.images_in_observations;
-    config.audit.robot_state = plan.audit_dir.is_some();
     config.operator.auto_acknowledge_s = Some(0.5);
-    let name = format!("task{task}-{subject}-trial{trial}.mcap");
+    config
+}
+
+/// Runs one configured session, its audit log named `name` in `config.audit.dir` (replaced
+/// if it exists), and scores it.
+pub fn run_session(
+    config: SessionConfig,
+    factory: PolicyFactory,
+    name: &str,
+    trial: u32,
+) -> TrialResult {
+    let wall = std::time::Instant::now();
+    let task = config.task.task;
+    let subject = config.sensors.subject.clone();
+    let audit_dir = config.audit.dir.clone();
     let options = SetupOptions {
-        audit_file_name: Some(name.clone()),
+        audit_file_name: Some(name.to_string()),
         ..SetupOptions::default()
     };
     let mut result = TrialResult {
         task,
-        subject: subject.to_string(),
+        subject,
         trial,
         success: false,
         timesteps: 0,
@@ -159,10 +191,10 @@ fn run_trial(
         faults: Vec::new(),
         robot_time_s: 0.0,
         wall_s: 0.0,
-        audit_log: plan.audit_dir.as_ref().map(|d| d.join(&name)),
+        audit_log: Some(audit_dir.join(name)),
         error: None,
     };
-    let _ = std::fs::remove_file(audit_dir.join(&name));
+    let _ = std::fs::remove_file(audit_dir.join(name));
     let outcome = prepare(
         config,
         factory,

@@ -15,7 +15,8 @@
 //! transitions), [`operator`] (console and scripted operators), [`motion`] (scripted steps),
 //! [`scene`] (the simulated scene), [`session`] (the state machine and the tick loop), [`setup`]
 //! (building a session from its config), [`evaluation`] (the paper's protocol over many
-//! sessions).
+//! sessions), [`dataset`] (sessions as LeRobot dataset episodes), [`recording`] (`usvla
+//! record`: expert demonstrations in the virtual patient).
 //!
 //! This crate must never send the arm anything but a `safety_qp::VerifiedCommand` (the driver's
 //! motion API takes nothing else), never keep moving when the audit log refuses a record, and
@@ -23,12 +24,14 @@
 
 pub mod chunks;
 pub mod config;
+pub mod dataset;
 pub mod evaluation;
 pub mod inference;
 pub mod live_view;
 pub mod motion;
 pub mod offload;
 pub mod operator;
+pub mod recording;
 pub mod registration;
 pub mod scene;
 pub mod sensors;

@@ -24,6 +24,8 @@ enum Command {
     Run(commands::run::RunArgs),
     /// The paper's evaluation protocol through the full stack.
     Eval(commands::eval::EvalArgs),
+    /// Expert demonstrations in the virtual patient as a LeRobot v3.0 dataset.
+    Record(commands::record::RecordArgs),
     /// The safety filter as a command-line tool.
     #[command(subcommand)]
     Safety(commands::safety::SafetyCommand),
@@ -51,6 +53,7 @@ fn main() -> ExitCode {
         Command::Demo(args) => commands::demo::run(&args),
         Command::Run(args) => commands::run::run(&args),
         Command::Eval(args) => commands::eval::run(&args),
+        Command::Record(args) => commands::record::run(&args),
         Command::Safety(command) => commands::safety::run(command),
         Command::Policy(args) => commands::policy::run(args).map(|()| ExitCode::SUCCESS),
         Command::Sim(command) => commands::sim::run(command).map(|()| ExitCode::SUCCESS),

@@ -25,7 +25,7 @@ use crate::survey::{self, NormalErrorBudget, NormalEstimate, SkinModel};
 use audit_logs::{
     ChunkRecord, Entry, FaultRecord, LogLine, OperatorAction, RawImage, RobotStateRecord,
     SessionWriter, StateTransition, TickMeasurements, TickOutcome, TickRecord, Time,
-    VerifierVerdict,
+    VerifierVerdict, topics,
 };
 use hw_ur7e::kinematics::pose_to_ur;
 use hw_ur7e::modes::{robot_mode, safety_mode};
@@ -157,6 +157,8 @@ struct Run {
     capture: Offload<RobotState, Result<Frames, SensorError>>,
     /// Tick and robot state of the images being captured.
     capturing: Option<(u64, RobotState)>,
+    /// Tick whose images were last logged.
+    frames_logged_tick: Option<u64>,
     sensors: Arc<Mutex<Box<dyn Sensors>>>,
     truth: Option<GroundTruth>,
     operator: Box<dyn Operator>,
@@ -294,6 +296,7 @@ pub fn run(parts: SessionParts) -> Result<SessionReport, SessionError> {
         chunk_in_qp: None,
         capture,
         capturing: None,
+        frames_logged_tick: None,
         sensors,
         truth: parts.ground_truth,
         operator: parts.operator,

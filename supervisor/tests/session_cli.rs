@@ -95,3 +95,51 @@ fn eval_writes_json_a_table_and_a_plot() {
     assert_eq!(&png[1..4], b"PNG");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn bad_record_and_dataset_export_options_are_one_line_errors() {
+    let dir = scratch("record-bad");
+    let out = dir.join("ds");
+    let out_s = out.to_str().unwrap();
+    let one_line = |args: &[&str], wanted: &str| {
+        let (code, stdout, stderr) = usvla(args);
+        assert_eq!(code, 2, "{args:?}: {stdout}{stderr}");
+        assert_eq!(stderr.trim().lines().count(), 1, "{args:?}: {stderr}");
+        assert!(stderr.contains(wanted), "{args:?}: {stderr}");
+    };
+    one_line(
+        &["record", "--out", out_s, "--subjects", "heldout-18.1"],
+        "held-out",
+    );
+    one_line(&["record", "--out", out_s, "--tasks", "9"], "--tasks");
+    one_line(
+        &["record", "--out", out_s, "--start-poses", "8"],
+        "--start-poses",
+    );
+    one_line(&["record", "--out", dir.to_str().unwrap()], "exists");
+    let missing = dir.join("missing.mcap");
+    one_line(
+        &[
+            "audit",
+            "export",
+            missing.to_str().unwrap(),
+            "--lerobot",
+            out_s,
+        ],
+        "missing.mcap",
+    );
+    one_line(
+        &[
+            "audit",
+            "export",
+            missing.to_str().unwrap(),
+            missing.to_str().unwrap(),
+            "--rerun",
+            out_s,
+        ],
+        "exactly one file",
+    );
+    assert!(!out.exists(), "no dataset left by a refused command");
+    assert!(!dir.join("ds.partial").exists(), "nor a half-made one");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -52,16 +52,28 @@ pub enum AuditCommand {
         /// The session file.
         file: PathBuf,
     },
-    /// Export a session as a Rerun recording (.rrd): TCP path, nominal and filtered chunk
-    /// trajectories, probe and body surface in 3D, images, force, torque and constraint margins
-    /// as time series, state changes and the text log. Needs a build with the cargo feature
-    /// `rerun`. Exit 0 exported, 4 exported the readable part of an incomplete file.
+    /// Export sessions. `--rerun OUT.rrd` (one session): a Rerun recording with the TCP path,
+    /// nominal and filtered chunk trajectories, probe and body surface in 3D, images, force,
+    /// torque and constraint margins as time series, state changes and the text log (needs a
+    /// build with the cargo feature `rerun`; exit 4 when only the readable part of an
+    /// incomplete file was exported). `--lerobot DIR` (one or more sessions): a LeRobot v3.0
+    /// dataset, one episode per session, one frame per scan tick (the sessions must have logged
+    /// their images every tick, `[audit] frames_every_tick = true`, as `usvla record` does).
+    #[command(group(clap::ArgGroup::new("format").required(true).args(["rerun", "lerobot"])))]
     Export {
-        /// The session file.
-        file: PathBuf,
+        /// The session files (.mcap).
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
         /// The recording to write (must not exist).
         #[arg(long, value_name = "OUT.rrd")]
-        rerun: PathBuf,
+        rerun: Option<PathBuf>,
+        /// The dataset directory to write (must not exist).
+        #[arg(long, value_name = "DIR")]
+        lerobot: Option<PathBuf>,
+        /// Export sessions whose log does not verify (incomplete or tampered); the dataset card
+        /// records each log's verdict.
+        #[arg(long)]
+        allow_unverified: bool,
     },
     /// Generate an ed25519 key pair for signing sessions (`audit-signing.key`, `.pub`).
     Keygen {
@@ -144,7 +156,19 @@ pub fn run(command: AuditCommand) -> Result<ExitCode> {
                 None => Ok(ExitCode::SUCCESS),
             }
         }
-        AuditCommand::Export { file, rerun } => export(&file, &rerun),
+        AuditCommand::Export {
+            files,
+            rerun,
+            lerobot,
+            allow_unverified,
+        } => match (rerun, lerobot) {
+            (Some(out), None) => match files.as_slice() {
+                [file] => export(file, &out),
+                _ => anyhow::bail!("--rerun exports one session; give exactly one file"),
+            },
+            (None, Some(dir)) => export_lerobot(&files, &dir, allow_unverified),
+            _ => anyhow::bail!("give one of --rerun OUT.rrd or --lerobot DIR"),
+        },
         AuditCommand::Keygen { out } => {
             let files = audit_logs::generate_keypair(&out)?;
             super::print_json(&serde_json::json!({
@@ -160,6 +184,56 @@ pub fn run(command: AuditCommand) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
     }
+}
+
+/// Exports sessions as a LeRobot dataset (`usvla audit export --lerobot`): every log must
+/// export, or no dataset is left.
+fn export_lerobot(
+    files: &[PathBuf],
+    dir: &std::path::Path,
+    allow_unverified: bool,
+) -> Result<ExitCode> {
+    use supervisor::dataset::{self, ExportOptions};
+    let started = std::time::Instant::now();
+    let mut writer = lerobot_dataset::DatasetWriter::create(
+        dir,
+        dataset::spec(),
+        lerobot_dataset::WriterOptions::default(),
+    )?;
+    let options = ExportOptions { allow_unverified };
+    let mut episodes = Vec::new();
+    for file in files {
+        match dataset::export_log(&mut writer, file, &options) {
+            Ok(episode) => episodes.push(episode),
+            Err(e) => {
+                // Nothing of a half-made dataset is left behind.
+                let _ = writer.abort();
+                return Err(e.into());
+            }
+        }
+    }
+    let card = dataset::card_sources(
+        "Source sessions",
+        "Each episode is one audit log exported by `usvla audit export --lerobot`.",
+        &episodes,
+    );
+    let summary = writer.finish(&card)?;
+    let elapsed_s = started.elapsed().as_secs_f64();
+    super::print_json(&serde_json::json!({
+        "dataset": summary.root.display().to_string(),
+        "episodes": episodes,
+        "frames": summary.frames,
+        "bytes": summary.bytes,
+        "elapsed_s": elapsed_s,
+    }))?;
+    eprintln!(
+        "exported {} sessions ({} frames, {} bytes) to {} in {elapsed_s:.1} s",
+        summary.episodes,
+        summary.frames,
+        summary.bytes,
+        summary.root.display()
+    );
+    Ok(ExitCode::SUCCESS)
 }
 
 /// Exports a session as a Rerun recording (`usvla audit export`, `usvla demo --rerun`).

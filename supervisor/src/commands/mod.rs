@@ -4,6 +4,7 @@ pub mod audit;
 pub mod demo;
 pub mod eval;
 pub mod policy;
+pub mod record;
 pub mod run;
 pub mod safety;
 pub mod sim;

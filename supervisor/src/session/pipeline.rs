@@ -37,6 +37,63 @@ impl Run {
         if self.state == SupervisorState::Scan {
             self.maybe_request(r);
         }
+        if self.state == SupervisorState::Scan && self.config.audit.frames_every_tick {
+            self.record_frames(r);
+        }
+    }
+
+    /// Captures and logs this tick's images where the pipeline has not ([`AuditConfig`]'s
+    /// `frames_every_tick`, lock-step only: the capture is waited for).
+    ///
+    /// [`AuditConfig`]: crate::config::AuditConfig
+    fn record_frames(&mut self, r: &Reading) {
+        if self.frames_logged_tick == Some(self.tick) || self.capture.busy() {
+            return;
+        }
+        let captured = self
+            .capture
+            .submit(r.robot.clone())
+            .and_then(|()| self.capture.take(self.answer_wait()));
+        match captured {
+            Ok(Some(done)) => match done.result {
+                Ok(frames) => self.log_frames(self.tick, &r.robot, &frames),
+                Err(e) => self.fault("sensor", "frames", e.to_string()),
+            },
+            Ok(None) => self.fault(
+                "sensor",
+                "frames",
+                "no images captured for the record within the lock-step wait".into(),
+            ),
+            Err(e) => self.fault("sensor", "frames", e.to_string()),
+        }
+    }
+
+    /// Logs the images of tick `tick` (robot state `robot`), once per tick.
+    fn log_frames(&mut self, tick: u64, robot: &RobotState, frames: &Frames) {
+        if self.frames_logged_tick == Some(tick) {
+            return;
+        }
+        self.frames_logged_tick = Some(tick);
+        let stamp = Time::from_ns(robot_ns(robot.timestamp_s));
+        for (topic, frame, image) in [
+            (topics::ULTRASOUND, "ultrasound", &frames.ultrasound),
+            (topics::SIDE_CAMERA, "side_camera", &frames.side),
+            (topics::WRIST_CAMERA, "wrist_camera", &frames.wrist),
+        ] {
+            let raw = RawImage {
+                timestamp: stamp,
+                frame_id: frame.into(),
+                width: image.width as u32,
+                height: image.height as u32,
+                encoding: if image.channels == 1 { "mono8" } else { "rgb8" }.into(),
+                step: (image.width * image.channels) as u32,
+                data: image.data.clone(),
+            };
+            self.log(audit_logs::Entry::Image {
+                topic: topic.into(),
+                image: raw,
+            });
+        }
     }
 
     fn collect_chunk(&mut self, r: &Reading) {
@@ -353,29 +410,10 @@ impl Run {
         }
         let observation = self.observation(tick, robot, frames.as_ref());
         self.digests = digests(&observation);
-        if let Some(f) = frames
+        if let Some(f) = &frames
             && self.config.audit.images
         {
-            let stamp = Time::from_ns(robot_ns(robot.timestamp_s));
-            for (topic, frame, image) in [
-                ("/camera/ultrasound", "ultrasound", &f.ultrasound),
-                ("/camera/side", "side_camera", &f.side),
-                ("/camera/wrist", "wrist_camera", &f.wrist),
-            ] {
-                let raw = RawImage {
-                    timestamp: stamp,
-                    frame_id: frame.into(),
-                    width: image.width as u32,
-                    height: image.height as u32,
-                    encoding: if image.channels == 1 { "mono8" } else { "rgb8" }.into(),
-                    step: (image.width * image.channels) as u32,
-                    data: image.data.clone(),
-                };
-                self.log(audit_logs::Entry::Image {
-                    topic: topic.into(),
-                    image: raw,
-                });
-            }
+            self.log_frames(tick, robot, f);
         }
         if let Err(e) = self.worker.request(observation) {
             self.fault("policy", "request", e.to_string());

@@ -1,0 +1,190 @@
+//! Demonstrations as LeRobot datasets: `usvla record`'s path (expert sessions through the full
+//! stack, images logged every scan tick, exported episode by episode) and `usvla audit export
+//! --lerobot` on the logs it kept. Each episode asserts what it names: the expert reached the
+//! view, and the dataset holds one frame per scan tick of the session's own log.
+
+use std::path::{Path, PathBuf};
+use supervisor::dataset::{ExportError, ExportOptions, export_log, spec};
+use supervisor::recording::{RecordPlan, record};
+use system_tests::{builtin, scratch};
+
+fn plan(out: PathBuf, keep_logs: Option<PathBuf>) -> RecordPlan {
+    RecordPlan {
+        policy: "expert".into(),
+        tasks: vec![1],
+        subjects: vec!["train-3".into()],
+        start_poses: vec![0],
+        episodes_per_cell: 1,
+        seed: 11,
+        jobs: 1,
+        max_scan_s: 40.0,
+        out,
+        keep_logs,
+        keep_failed: false,
+    }
+}
+
+/// Every file under `root` with its bytes, by relative path.
+fn contents(root: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(dir) = stack.pop() {
+        for entry in std::fs::read_dir(&dir).expect("read dir") {
+            let path = entry.expect("entry").path();
+            if path.is_dir() {
+                stack.push(path);
+            } else {
+                let bytes = std::fs::read(&path).expect("read file");
+                out.push((
+                    path.strip_prefix(root).expect("prefix").to_path_buf(),
+                    bytes,
+                ));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+/// Scan ticks and side-camera images in the log, counted from its records.
+fn scan_ticks_and_images(log: &Path) -> (u64, u64) {
+    let (mut ticks, mut images) = (0, 0);
+    audit_logs::decode::read_records(
+        log,
+        audit_logs::reader::DEFAULT_RECORD_LIMIT,
+        |visit| {
+            match visit.record {
+                Ok(audit_logs::decode::StoredRecord::Entry(audit_logs::Entry::Tick(t)))
+                    if t.supervisor_state == "scan" =>
+                {
+                    ticks += 1
+                }
+                Ok(audit_logs::decode::StoredRecord::Entry(audit_logs::Entry::Image {
+                    topic,
+                    ..
+                })) if topic == audit_logs::topics::SIDE_CAMERA => images += 1,
+                _ => {}
+            }
+            std::ops::ControlFlow::Continue(())
+        },
+        |_| std::ops::ControlFlow::Continue(()),
+    )
+    .expect("read the log");
+    (ticks, images)
+}
+
+#[test]
+fn a_recorded_demonstration_is_a_dataset_with_one_frame_per_scan_tick_and_replays_byte_identically()
+{
+    let dir = scratch("datasets-record");
+    let logs = dir.join("logs");
+    let first = dir.join("first");
+    let report = record(
+        &plan(first.clone(), Some(logs.clone())),
+        &builtin,
+        &|_, _| {},
+    )
+    .expect("record");
+    assert_eq!(report.sessions, 1);
+    assert_eq!(
+        report.episodes, 1,
+        "the expert reaches the task-1 view: {:?}",
+        report.dropped
+    );
+    let inspected = lerobot_dataset::inspect(&first).expect("the dataset reads back");
+    assert_eq!((inspected.episodes, inspected.frames), (1, report.frames));
+    let log = std::fs::read_dir(&logs)
+        .expect("logs kept")
+        .map(|e| e.expect("entry").path())
+        .find(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .expect("one log");
+    let (ticks, images) = scan_ticks_and_images(&log);
+    assert!(ticks > 0);
+    assert_eq!(report.frames, ticks, "one frame per scan tick");
+    assert!(
+        images >= ticks,
+        "images every scan tick: {images} for {ticks} ticks"
+    );
+
+    // The same seed again: the same bytes, every file.
+    let second = dir.join("second");
+    record(&plan(second.clone(), None), &builtin, &|_, _| {}).expect("record again");
+    assert!(
+        contents(&first) == contents(&second),
+        "same seed, different dataset bytes"
+    );
+    assert!(
+        !dir.join(".second.logs").exists(),
+        "scratch logs are removed"
+    );
+
+    // `usvla audit export --lerobot` of the kept log gives the same frames.
+    let exported = dir.join("exported");
+    let mut writer =
+        lerobot_dataset::DatasetWriter::create(&exported, spec(), Default::default()).unwrap();
+    let episode = export_log(&mut writer, &log, &ExportOptions::default()).expect("export");
+    assert_eq!(episode.frames, report.frames);
+    assert_eq!(
+        episode.task,
+        sim::TaskId::from_number(1).unwrap().instruction()
+    );
+    assert_eq!(episode.verify_status, "verified");
+    writer.finish("").expect("finish");
+    let data = |root: &Path| {
+        contents(root)
+            .into_iter()
+            .filter(|(p, _)| p.starts_with("data"))
+            .collect::<Vec<_>>()
+    };
+    assert!(
+        data(&exported) == data(&first),
+        "export and record write the same frames"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn logs_that_cannot_become_episodes_are_refused_with_a_reason_and_leave_no_dataset() {
+    let dir = scratch("datasets-refused");
+    std::fs::create_dir_all(&dir).unwrap();
+    // A session that logged no images every tick (the default): no scan frames.
+    let mut config = system_tests::sim_config(1, "train-3", "expert", &dir);
+    config.task.max_scan_s = 5.0;
+    config.audit.images = false;
+    let run = system_tests::run_monitored(config, Default::default()).expect("session");
+    let log = run.audit_path.clone();
+    let out = dir.join("ds");
+    let mut writer =
+        lerobot_dataset::DatasetWriter::create(&out, spec(), Default::default()).unwrap();
+    let error = export_log(&mut writer, &log, &ExportOptions::default()).unwrap_err();
+    assert!(matches!(error, ExportError::NoScan { .. }), "{error}");
+    assert!(error.to_string().contains("frames_every_tick"), "{error}");
+
+    // A corrupt log is refused as not verified, unless allowed (then it still has no scan).
+    let corrupt = dir.join("corrupt.mcap");
+    let mut bytes = std::fs::read(&log).unwrap();
+    let middle = bytes.len() / 2;
+    bytes[middle] ^= 0xff;
+    std::fs::write(&corrupt, &bytes).unwrap();
+    let error = export_log(&mut writer, &corrupt, &ExportOptions::default()).unwrap_err();
+    assert!(matches!(error, ExportError::NotVerified { .. }), "{error}");
+    assert!(!error.to_string().contains('\n'), "one line: {error}");
+    // A missing log.
+    let error = export_log(
+        &mut writer,
+        &dir.join("missing.mcap"),
+        &ExportOptions::default(),
+    )
+    .unwrap_err();
+    assert!(error.to_string().contains("missing.mcap"), "{error}");
+    // Nothing was exported: the dataset cannot be finished, and no directory looks complete.
+    assert!(writer.finish("").is_err());
+    assert!(!out.exists());
+    // A held-out subject is refused before anything runs.
+    let mut held_out = plan(dir.join("held-out"), None);
+    held_out.subjects = vec!["heldout-22.9".into()];
+    let error = record(&held_out, &builtin, &|_, _| {}).unwrap_err();
+    assert!(error.to_string().contains("held-out"), "{error}");
+    assert!(!dir.join("held-out").exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}
