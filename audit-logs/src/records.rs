@@ -302,6 +302,12 @@ pub struct TickRecord {
     pub interventions: Vec<String>,
     /// Command sent or fallback.
     pub outcome: TickOutcome,
+    /// The policy's target for this tick from the plan, before any recording perturbation
+    /// and before the safety filter: `[x, y, z, rx, ry, rz]` (m, rad; scan ticks with a
+    /// target only).
+    #[serde(default, deserialize_with = "lenient_f64::opt_six")]
+    #[schemars(with = "Option<[Option<f64>; 6]>")]
+    pub plan_target: Option<[f64; 6]>,
     /// Measurements at decision time.
     pub measured: TickMeasurements,
 }

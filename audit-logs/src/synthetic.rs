@@ -66,6 +66,7 @@ pub fn tick_record(tick: u64) -> TickRecord {
                 target_pose: target,
             }
         },
+        plan_target: (!fallback).then_some(target),
         measured: TickMeasurements {
             force_n,
             surface_distance_m: Some(-0.002 - 0.001 * (phase * 0.3).cos()),

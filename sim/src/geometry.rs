@@ -53,13 +53,14 @@ pub fn probe_rotation(beam: Vector3<f64>, marker: Vector3<f64>) -> UnitQuaternio
     rotation_from_axes(x, y, z)
 }
 
-/// Seeded generator used everywhere randomness is needed.
-pub(crate) fn rng(seed: u64) -> ChaCha8Rng {
+/// Seeded generator used everywhere randomness is needed (the supervisor's recording
+/// perturbations too).
+pub fn rng(seed: u64) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(seed)
 }
 
 /// Uniform draw in `[lo, hi)`.
-pub(crate) fn uniform(rng: &mut ChaCha8Rng, lo: f64, hi: f64) -> f64 {
+pub fn uniform(rng: &mut ChaCha8Rng, lo: f64, hi: f64) -> f64 {
     let unit = (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
     lo + (hi - lo) * unit
 }

@@ -345,6 +345,38 @@ pub struct SessionConfig {
     pub survey: SurveyConfig,
     /// The operator.
     pub operator: OperatorConfig,
+    /// Recording perturbations of the scan's executed targets (twin only; absent: none).
+    pub perturbation: Option<PerturbationConfig>,
+}
+
+/// `[perturbation]`: seeded bumps added to the scan's targets before the safety filter, for
+/// demonstrations that show recovery (module `perturbation`). Lock-step twin only.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PerturbationConfig {
+    /// Peak horizontal displacement of a bump, mm (0-20).
+    pub translation_mm: f64,
+    /// Peak turn of a bump about a horizontal axis, deg (0-10).
+    pub rotation_deg: f64,
+}
+
+impl PerturbationConfig {
+    /// Checks the ranges.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if !(self.translation_mm.is_finite() && (0.0..=20.0).contains(&self.translation_mm)) {
+            return Err(bad(
+                "perturbation.translation_mm",
+                "must be within 0..=20 mm",
+            ));
+        }
+        if !(self.rotation_deg.is_finite() && (0.0..=10.0).contains(&self.rotation_deg)) {
+            return Err(bad(
+                "perturbation.rotation_deg",
+                "must be within 0..=10 deg",
+            ));
+        }
+        Ok(())
+    }
 }
 
 impl SessionConfig {
@@ -437,6 +469,15 @@ impl SessionConfig {
                 "robot.lock_step",
                 "lock-step is for twins only: set `is_twin = true` for a `usvla twin serve`",
             ));
+        }
+        if let Some(p) = &self.perturbation {
+            if !r.lock_step {
+                return Err(bad(
+                    "perturbation",
+                    "needs `robot.lock_step = true`: perturbations are for recordings in the twin, never a patient",
+                ));
+            }
+            p.validate()?;
         }
         if self.audit.frames_every_tick && !r.lock_step {
             return Err(bad(

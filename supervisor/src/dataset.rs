@@ -2,9 +2,10 @@
 //! the export of one audit log into a [`DatasetWriter`].
 //!
 //! One frame per scan tick that sent the arm a target: `observation.state` is the TCP pose
-//! measured when the tick was decided (the filter's input), `action` the absolute TCP pose
-//! target sent (a fallback's target where the filter replaced the step), the three images the
-//! newest logged before the tick's decision, and the task string the session's instruction
+//! measured when the tick was decided (the filter's input), `action` the demonstrator's
+//! absolute TCP pose target for the tick (the plan's target before any recording perturbation
+//! and the safety filter; in logs without one, the target sent), the three images the newest
+//! logged before the tick's decision, and the task string the session's instruction
 //! (from the `session.toml` the log carries). Poses are `[x, y, z, rx, ry, rz]` (m, rotation
 //! vector in rad, base frame), DESIGN.md's convention.
 //!
@@ -140,8 +141,10 @@ pub fn spec() -> DatasetSpec {
             FeatureSpec {
                 name: "action".into(),
                 kind: FeatureKind::Vector { names: pose_names },
-                description: "absolute TCP pose target sent to the arm at this tick, after the \
-                              safety filter: position (m) and rotation vector (rad), base frame"
+                description: "the demonstrator's absolute TCP pose target for this tick (before \
+                              any recording perturbation and the safety filter; see \
+                              filter.intervened): position (m) and rotation vector (rad), base \
+                              frame"
                     .into(),
             },
             camera(
@@ -460,7 +463,7 @@ impl FrameFacts {
 
 /// The frame of one scan tick; `None` where the tick sent no target (a safe stop).
 fn frame_of(tick: &TickRecord, images: &LatestImages) -> Result<Option<FrameFacts>, String> {
-    let (target, replaced) = match &tick.outcome {
+    let (sent, replaced) = match &tick.outcome {
         TickOutcome::Command { target_pose } => (*target_pose, false),
         TickOutcome::Fallback {
             target_pose: Some(target_pose),
@@ -470,6 +473,7 @@ fn frame_of(tick: &TickRecord, images: &LatestImages) -> Result<Option<FrameFact
             target_pose: None, ..
         } => return Ok(None),
     };
+    let target = tick.plan_target.unwrap_or(sent);
     let at = |what: &str| format!("tick {}: {what}", tick.tick);
     let state = measured_pose(tick)
         .and_then(|p| finite_f32(&p))
@@ -512,4 +516,102 @@ pub fn card_sources(title: &str, intro: &str, episodes: &[ExportedEpisode]) -> S
         ));
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tick_with_pose(tick: u64) -> TickRecord {
+        let mut record = audit_logs::synthetic::tick_record(tick);
+        record.supervisor_state = "scan".into();
+        record.request = serde_json::json!({"state": {"measured_pose": {
+            "position_m": [0.4, -0.1, 0.25], "rotation_vector_rad": [3.1, 0.05, 0.0]}}});
+        record.outcome = TickOutcome::Command {
+            target_pose: [0.41, -0.1, 0.25, 3.1, 0.05, 0.0],
+        };
+        record.interventions.clear();
+        record.plan_target = None;
+        record
+    }
+
+    #[test]
+    fn the_action_is_the_plan_target_where_the_log_has_one_else_the_target_sent() {
+        let images = LatestImages::default();
+        let mut tick = tick_with_pose(3);
+        tick.plan_target = Some([0.42, -0.1, 0.25, 3.1, 0.05, 0.0]);
+        let frame = frame_of(&tick, &images).unwrap().unwrap();
+        assert_eq!(frame.action[0], 0.42f32);
+        assert_eq!(frame.state[0], 0.4f32);
+        assert_eq!(frame.intervened, [0.0]);
+        tick.plan_target = None;
+        let frame = frame_of(&tick, &images).unwrap().unwrap();
+        assert_eq!(frame.action[0], 0.41f32);
+        // A fallback with a target is a frame flagged as an intervention; a safe stop is none.
+        tick.outcome = TickOutcome::Fallback {
+            fallback: "hold".into(),
+            reason: "infeasible".into(),
+            target_pose: Some([0.4, -0.1, 0.25, 3.1, 0.05, 0.0]),
+        };
+        assert_eq!(frame_of(&tick, &images).unwrap().unwrap().intervened, [1.0]);
+        tick.outcome = TickOutcome::Fallback {
+            fallback: "safe_stop".into(),
+            reason: "x".into(),
+            target_pose: None,
+        };
+        assert!(frame_of(&tick, &images).unwrap().is_none());
+    }
+
+    #[test]
+    fn non_finite_poses_and_wrong_images_are_errors_naming_the_tick_or_topic() {
+        let images = LatestImages::default();
+        let mut tick = tick_with_pose(9);
+        tick.plan_target = Some([f64::NAN, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        let e = frame_of(&tick, &images).err().unwrap();
+        assert!(e.contains("tick 9"), "{e}");
+        tick.plan_target = None;
+        tick.outcome = TickOutcome::Command {
+            target_pose: [f64::NAN, 0.0, 0.0, 0.0, 0.0, 0.0],
+        };
+        assert!(frame_of(&tick, &images).is_err());
+        let mut tick = tick_with_pose(9);
+        tick.request = serde_json::json!({});
+        assert!(frame_of(&tick, &images).is_err());
+        let image = RawImage {
+            timestamp: audit_logs::Time::from_ns(0),
+            frame_id: "side_camera".into(),
+            width: 10,
+            height: 10,
+            encoding: "rgb8".into(),
+            step: 30,
+            data: vec![0; 300],
+        };
+        let e = LatestImages::default()
+            .update(topics::SIDE_CAMERA, &image)
+            .unwrap_err();
+        assert!(e.contains("/camera/side") && e.contains("224x224"), "{e}");
+        let mut short = image.clone();
+        short.width = CAMERA_PX;
+        short.height = CAMERA_PX;
+        short.step = CAMERA_PX * 3;
+        let e = LatestImages::default()
+            .update(topics::SIDE_CAMERA, &short)
+            .unwrap_err();
+        assert!(e.contains("bytes"), "{e}");
+        // Grey ultrasound becomes three equal channels.
+        let (height, width) = ULTRASOUND_PX;
+        let grey = RawImage {
+            width,
+            height,
+            encoding: "mono8".into(),
+            step: width,
+            data: (0..width * height).map(|i| (i % 251) as u8).collect(),
+            ..image
+        };
+        let mut latest = LatestImages::default();
+        latest.update(topics::ULTRASOUND, &grey).unwrap();
+        let rgb = latest.ultrasound.unwrap();
+        assert_eq!(rgb.data.len(), (width * height * 3) as usize);
+        assert_eq!(&rgb.data[3 * 7..3 * 8], &[7, 7, 7]);
+    }
 }

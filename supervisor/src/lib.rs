@@ -16,7 +16,8 @@
 //! [`scene`] (the simulated scene), [`session`] (the state machine and the tick loop), [`setup`]
 //! (building a session from its config), [`evaluation`] (the paper's protocol over many
 //! sessions), [`dataset`] (sessions as LeRobot dataset episodes), [`recording`] (`usvla
-//! record`: expert demonstrations in the virtual patient).
+//! record`: expert demonstrations in the virtual patient), [`perturbation`] (seeded bumps of
+//! the executed targets for recovery demonstrations).
 //!
 //! This crate must never send the arm anything but a `safety_qp::VerifiedCommand` (the driver's
 //! motion API takes nothing else), never keep moving when the audit log refuses a record, and
@@ -31,6 +32,7 @@ pub mod live_view;
 pub mod motion;
 pub mod offload;
 pub mod operator;
+pub mod perturbation;
 pub mod recording;
 pub mod registration;
 pub mod scene;

@@ -13,6 +13,7 @@
 //! seed gives a byte-identical dataset. Unsuccessful episodes are dropped (the report says
 //! which and why) unless asked to keep them.
 
+use crate::config::PerturbationConfig;
 use crate::dataset::{self, ExportOptions};
 use crate::evaluation::{TrialResult, run_session, trial_config};
 use crate::setup::PolicyFactory;
@@ -52,6 +53,9 @@ pub struct RecordPlan {
     pub keep_logs: Option<PathBuf>,
     /// Keep unsuccessful episodes too.
     pub keep_failed: bool,
+    /// Seeded bumps of the executed targets (each episode's seed), for recovery
+    /// demonstrations; the dataset's action stays the demonstrator's target.
+    pub perturbation: Option<PerturbationConfig>,
 }
 
 /// One planned episode.
@@ -177,6 +181,9 @@ impl RecordPlan {
         }
         if !(self.max_scan_s.is_finite() && self.max_scan_s > 0.0 && self.max_scan_s <= 3600.0) {
             return plan("--max-scan-s must be in (0, 3600]".into());
+        }
+        if let Some(p) = &self.perturbation {
+            p.validate().map_err(|e| RecordError::Plan(e.to_string()))?;
         }
         Ok(())
     }
@@ -314,6 +321,7 @@ fn run_episode(
     config.audit.images = true;
     config.audit.frames_every_tick = true;
     config.audit.robot_state = false;
+    config.perturbation = plan.perturbation;
     let name = format!(
         "episode{index:05}-task{}-{}-start{}-rep{}.mcap",
         episode.task, episode.subject, episode.start_pose, episode.repetition
@@ -373,6 +381,19 @@ fn protocol_card(plan: &RecordPlan, kept: &[PlannedEpisode], dropped: &[DroppedE
             "Only successful episodes are kept."
         }
     ));
+    if let Some(p) = &plan.perturbation {
+        out.push_str(&format!(
+            "Perturbations: every 3.5-5.5 s of scan (the first 1-3 s in) a {} s bump, weighted \
+             sin², moves the executed target by up to {} mm in a random horizontal direction \
+             and turns it by up to {} deg about a random horizontal axis, seeded by the \
+             episode's policy seed (`supervisor::perturbation`). The bump passes through the \
+             safety filter like any target; `action` is the demonstrator's own target, its \
+             answer to the displaced state.\n\n",
+            crate::perturbation::BUMP_S,
+            p.translation_mm,
+            p.rotation_deg
+        ));
+    }
     out.push_str("| episode | task | subject | start pose | repetition | policy seed |\n");
     out.push_str("|---|---|---|---|---|---|\n");
     for (i, e) in kept.iter().enumerate() {
@@ -414,6 +435,7 @@ mod tests {
             out: PathBuf::from("/nonexistent/ds"),
             keep_logs: None,
             keep_failed: false,
+            perturbation: None,
         }
     }
 
@@ -460,6 +482,12 @@ mod tests {
         assert!(p.validate().is_err());
         let mut p = plan();
         p.episodes_per_cell = 0;
+        assert!(p.validate().is_err());
+        let mut p = plan();
+        p.perturbation = Some(PerturbationConfig {
+            translation_mm: 50.0,
+            rotation_deg: 1.0,
+        });
         assert!(p.validate().is_err());
         assert!(plan().validate().is_ok());
     }

@@ -159,6 +159,10 @@ struct Run {
     capturing: Option<(u64, RobotState)>,
     /// Tick whose images were last logged.
     frames_logged_tick: Option<u64>,
+    /// Recording perturbations of the scan's targets (`[perturbation]`).
+    perturbation: Option<crate::perturbation::Perturbation>,
+    /// This tick's target from the plan, before any perturbation (scan only).
+    plan_target: Option<Isometry3<f64>>,
     sensors: Arc<Mutex<Box<dyn Sensors>>>,
     truth: Option<GroundTruth>,
     operator: Box<dyn Operator>,
@@ -280,6 +284,11 @@ pub fn run(parts: SessionParts) -> Result<SessionReport, SessionError> {
         parts.config.policy.blending,
         parts.config.policy.freeze_steps,
     );
+    let perturbation = parts
+        .config
+        .perturbation
+        .as_ref()
+        .map(|p| crate::perturbation::Perturbation::new(p, parts.config.policy.seed));
     let mut run = Run {
         limits: parts.limits,
         settings,
@@ -297,6 +306,8 @@ pub fn run(parts: SessionParts) -> Result<SessionReport, SessionError> {
         capture,
         capturing: None,
         frames_logged_tick: None,
+        perturbation,
+        plan_target: None,
         sensors,
         truth: parts.ground_truth,
         operator: parts.operator,

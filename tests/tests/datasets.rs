@@ -21,7 +21,38 @@ fn plan(out: PathBuf, keep_logs: Option<PathBuf>) -> RecordPlan {
         out,
         keep_logs,
         keep_failed: false,
+        perturbation: None,
     }
+}
+
+/// Scan ticks the filter passed unchanged, and those of them whose target sent lies more than
+/// 1 mm (horizontally) from the plan's target. Without perturbation a passed step reaches the
+/// plan's target exactly (to rounding), so any such tick carries a bump.
+fn displaced_ticks(log: &Path) -> (u64, u64) {
+    let (mut ticks, mut displaced) = (0u64, 0u64);
+    audit_logs::decode::read_records(
+        log,
+        audit_logs::reader::DEFAULT_RECORD_LIMIT,
+        |visit| {
+            if let Ok(audit_logs::decode::StoredRecord::Entry(audit_logs::Entry::Tick(t))) =
+                visit.record
+                && t.supervisor_state == "scan"
+                && t.interventions.is_empty()
+                && let (Some(plan), audit_logs::TickOutcome::Command { target_pose }) =
+                    (t.plan_target, &t.outcome)
+            {
+                ticks += 1;
+                let off = (plan[0] - target_pose[0]).hypot(plan[1] - target_pose[1]);
+                if off > 1e-3 {
+                    displaced += 1;
+                }
+            }
+            std::ops::ControlFlow::Continue(())
+        },
+        |_| std::ops::ControlFlow::Continue(()),
+    )
+    .expect("read the log");
+    (ticks, displaced)
 }
 
 /// Every file under `root` with its bytes, by relative path.
@@ -186,5 +217,38 @@ fn logs_that_cannot_become_episodes_are_refused_with_a_reason_and_leave_no_datas
     let error = record(&held_out, &builtin, &|_, _| {}).unwrap_err();
     assert!(error.to_string().contains("held-out"), "{error}");
     assert!(!dir.join("held-out").exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_perturbed_demonstration_still_reaches_the_view_and_records_the_experts_own_targets() {
+    let dir = scratch("datasets-perturbed");
+    let logs = dir.join("logs");
+    let mut perturbed = plan(dir.join("ds"), Some(logs.clone()));
+    perturbed.perturbation = Some(supervisor::config::PerturbationConfig {
+        translation_mm: 5.0,
+        rotation_deg: 2.0,
+    });
+    let report = record(&perturbed, &builtin, &|_, _| {}).expect("record");
+    assert_eq!(
+        report.episodes, 1,
+        "the expert recovers: {:?}",
+        report.dropped
+    );
+    let log = std::fs::read_dir(&logs)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .expect("one log");
+    // Where a bump is on, the target sent (the plan's target plus the bump) is off the plan's
+    // own target, which the dataset records as the action. A 5 mm bump is above 1 mm while
+    // sin² > 0.2, 70% of its 1.5 s (16 ticks), and one starts every 3.5-5.5 s: a scan of
+    // 15 s or more holds at least two, 30 ticks, of which more than 5 must pass the filter
+    // unchanged.
+    let (ticks, displaced) = displaced_ticks(&log);
+    assert!(
+        ticks > 0 && displaced > 5,
+        "{displaced} of {ticks} scan ticks displaced by a bump"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -48,6 +48,13 @@ pub struct RecordArgs {
     /// Keep unsuccessful episodes too (default: only successful ones).
     #[arg(long)]
     pub keep_failed: bool,
+    /// Recovery demonstrations: seeded bumps of the executed target, peak displacement in mm
+    /// (0-20); the recorded action stays the demonstrator's target.
+    #[arg(long, default_value_t = 0.0)]
+    pub perturb_mm: f64,
+    /// Peak turn of the bumps, deg (0-10).
+    #[arg(long, default_value_t = 0.0)]
+    pub perturb_deg: f64,
 }
 
 /// Records the demonstrations.
@@ -68,6 +75,12 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<ExitCode> {
         out: args.out.clone(),
         keep_logs: args.keep_logs.clone(),
         keep_failed: args.keep_failed,
+        perturbation: (args.perturb_mm != 0.0 || args.perturb_deg != 0.0).then_some(
+            supervisor::config::PerturbationConfig {
+                translation_mm: args.perturb_mm,
+                rotation_deg: args.perturb_deg,
+            },
+        ),
     };
     plan.validate()?;
     if args.out.exists() {

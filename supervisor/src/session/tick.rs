@@ -356,6 +356,7 @@ impl Run {
         } else {
             self.limits.speed.free_m_s
         };
+        self.plan_target = None;
         let step = match self.state {
             SupervisorState::Survey => {
                 match self.survey.as_ref().and_then(|p| p.waypoints.get(p.next)) {
@@ -378,7 +379,14 @@ impl Run {
                 &self.step_limits(self.limits.speed.into_tissue_m_s),
             ),
             SupervisorState::Scan => match self.plan.target(self.tick) {
-                Some(target) => return Step::between(commanded, &target).to_array().to_vec(),
+                Some(target) => {
+                    self.plan_target = Some(target);
+                    let executed = match &self.perturbation {
+                        Some(p) => p.apply(&target, r.robot.timestamp_s - self.state_since_s),
+                        None => target,
+                    };
+                    return Step::between(commanded, &executed).to_array().to_vec();
+                }
                 None => Step::default(),
             },
             SupervisorState::Hold => Step::default(),
@@ -618,6 +626,7 @@ impl Run {
             },
             interventions,
             outcome,
+            plan_target: self.plan_target.take().map(|t| pose_to_ur(&t)),
             measured: TickMeasurements {
                 force_n: r.axial_force_n,
                 surface_distance_m: r.surface_distance_m,
