@@ -52,6 +52,8 @@ pub struct TrialResult {
     pub ticks: u64,
     /// Faults seen.
     pub faults: Vec<String>,
+    /// Why the session ended (the supervisor's report).
+    pub end_reason: String,
     /// Robot time, s.
     pub robot_time_s: f64,
     /// Wall time, s.
@@ -189,6 +191,7 @@ pub fn run_session(
         interventions: 0,
         ticks: 0,
         faults: Vec::new(),
+        end_reason: String::new(),
         robot_time_s: 0.0,
         wall_s: 0.0,
         audit_log: Some(audit_dir.join(name)),
@@ -222,6 +225,7 @@ pub fn run_session(
                 .map(|f| format!("{}/{}: {}", f.source, f.code, f.message))
                 .collect();
             result.robot_time_s = report.robot_time_s;
+            result.end_reason = report.end_reason.clone();
         }
         Err(e) => result.error = Some(e),
     }
@@ -413,6 +417,7 @@ mod tests {
             interventions: 0,
             ticks: 0,
             faults: vec![],
+            end_reason: String::new(),
             robot_time_s: 0.0,
             wall_s: 0.0,
             audit_log: None,

@@ -121,8 +121,13 @@ pub enum RecordError {
         reason: String,
     },
     /// No episode was kept.
-    #[error("no episode was kept ({0} dropped): nothing to write")]
-    Empty(usize),
+    #[error("no episode was kept, nothing to write: {dropped} dropped, the first: {first}")]
+    Empty {
+        /// Episodes dropped.
+        dropped: usize,
+        /// Why the first one was.
+        first: String,
+    },
 }
 
 impl RecordPlan {
@@ -276,7 +281,10 @@ pub fn record(
     }
     if kept.is_empty() {
         let _ = writer.abort();
-        return Err(RecordError::Empty(dropped.len()));
+        return Err(RecordError::Empty {
+            dropped: dropped.len(),
+            first: dropped.first().map_or_else(String::new, |d| d.why.clone()),
+        });
     }
     let card = protocol_card(plan, &kept, &dropped);
     let summary = writer.finish(&card)?;
@@ -346,8 +354,8 @@ fn keep_or_drop(
             format!("; faults: {}", result.faults.join("; "))
         };
         return Err(format!(
-            "not successful after {} scan ticks{faults}",
-            result.timesteps
+            "not successful after {} scan ticks (session ended: {}){faults}",
+            result.timesteps, result.end_reason
         ));
     }
     let log = result
