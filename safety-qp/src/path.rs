@@ -120,11 +120,9 @@ impl Affine {
     }
 
     /// Clarabel's `s = b - A x`: the slack equals this expression.
-    fn row(&self) -> Row {
-        Row::new(
-            self.constant,
-            self.terms.iter().map(|(col, coef)| (*col, -coef)).collect(),
-        )
+    fn row(mut self) -> Row {
+        self.terms.iter_mut().for_each(|(_, coef)| *coef = -*coef);
+        Row::new(self.constant, self.terms)
     }
 }
 
@@ -141,6 +139,13 @@ struct Margin {
 
 /// A 3-vector of affine expressions.
 type Affine3 = [Affine; 3];
+
+/// A motion as expressions, translation (mm) and first-order rotation (mrad): one step's, or
+/// (for the joint rows) a step's pose offset from the start.
+struct Twist {
+    dp: Affine3,
+    dphi: Affine3,
+}
 
 fn dot(v: &Vector3<f64>, e: &Affine3) -> Affine {
     (0..3).fold(Affine::default(), |acc, i| acc.plus(&e[i], v[i]))
@@ -200,6 +205,14 @@ impl PathBuilder<'_> {
                 Affine::default().plus_term(col_x(k, i), 1.0)
             }
         })
+    }
+
+    /// Translation and rotation of step k.
+    fn twist(&self, k: usize) -> Twist {
+        Twist {
+            dp: self.translation_step(k),
+            dphi: self.rotation_step(k),
+        }
     }
 
     /// Translation of step k (mm); step 0 is the previous commanded step.
@@ -285,6 +298,7 @@ impl PathBuilder<'_> {
         let v_dt = s.speed_limit_ahead(l, k) * dt * MM;
         let w_dt = s.w_max_rad_s * dt * MM;
         let near = self.near_at(k);
+        let (here, before) = (self.twist(k), self.twist(k - 1));
 
         // Speed: (v dt, x_k - x_{k-1}) ∈ SOC, i.e. |dp_k| <= v_max dt.
         cone(
@@ -292,7 +306,7 @@ impl PathBuilder<'_> {
             ConstraintKind::Speed,
             step_index,
             v_dt - TIGHTEN,
-            &self.translation_step(k),
+            here.dp.clone(),
         );
         // Angular speed: (w dt, ω_k + δ_k - δ_{k-1}) ∈ SOC, i.e. |dphi_k| <= w_max dt.
         cone(
@@ -300,33 +314,33 @@ impl PathBuilder<'_> {
             ConstraintKind::AngularSpeed,
             step_index,
             w_dt - TIGHTEN,
-            &self.rotation_step(k),
+            here.dphi.clone(),
         );
         // Acceleration: (a dt², dp_k - dp_{k-1}) ∈ SOC, i.e. |dp_k - dp_{k-1}| <= a_max dt².
         let a_dt2 = l.acceleration.linear_m_s2 * dt * dt * MM;
-        let accel = sub3(&self.translation_step(k), &self.translation_step(k - 1));
+        let accel = sub3(&here.dp, &before.dp);
         cone(
             problem,
             ConstraintKind::Acceleration,
             step_index,
             a_dt2 - TIGHTEN,
-            &accel,
+            accel,
         );
         // Angular acceleration: |dphi_k - dphi_{k-1}| <= alpha_max dt².
         let alpha_dt2 = l.acceleration.angular_rad_s2 * dt * dt * MM;
-        let angular_accel = sub3(&self.rotation_step(k), &self.rotation_step(k - 1));
+        let angular_accel = sub3(&here.dphi, &before.dphi);
         cone(
             problem,
             ConstraintKind::AngularAcceleration,
             step_index,
             alpha_dt2 - TIGHTEN,
-            &angular_accel,
+            angular_accel,
         );
 
         if near {
             // Into tissue near the skin: -n·dp_k <= v_into dt  <=>  v_into dt + n·dp_k >= 0.
-            let into = dot(&s.normal, &self.translation_step(k))
-                .plus_constant(l.speed.into_tissue_m_s * dt * MM - TIGHTEN);
+            let into =
+                dot(&s.normal, &here.dp).plus_constant(l.speed.into_tissue_m_s * dt * MM - TIGHTEN);
             problem.linear(ConstraintKind::IntoTissue, step_index, true, into.row());
         }
         self.add_workspace(problem, k);
@@ -341,13 +355,13 @@ impl PathBuilder<'_> {
             Some(limit_rad) if limit_rad > TILT_TIGHTEN_RAD => {
                 self.add_tilt(problem, k, w_dt, limit_rad)
             }
-            _ => self.add_unknown_normal(problem, k),
+            _ => self.add_unknown_normal(problem, k, &here),
         }
         if let Some(edge) = s.loaded_edge_m(l) {
-            self.add_edge(problem, k, &edge);
+            self.add_edge(problem, k, &edge, &here);
         }
         self.add_joints(problem, k, w_dt);
-        self.add_joint_speed(problem, k);
+        self.add_joint_speed(problem, k, &here);
     }
 
     /// Workspace: `e_i·(p0 + x_k) <= max_i`, `e_i·(p0 + x_k) >= min_i`, `n̂·(p0 + x_k) <= h`,
@@ -590,7 +604,7 @@ impl PathBuilder<'_> {
     /// acceleration rows let a step remove, so the rows stay feasible from a moving state and
     /// the motion brakes to rest. The tilt row is left out: the axis cannot turn, so a tilt
     /// recovery could only make the QP infeasible.
-    fn add_unknown_normal(&self, problem: &mut ConicProblem, k: usize) {
+    fn add_unknown_normal(&self, problem: &mut ConicProblem, k: usize, here: &Twist) {
         let (l, s) = (self.limits, self.situation);
         let dt = s.dt;
         let previous = &self.state.previous_step;
@@ -607,7 +621,7 @@ impl PathBuilder<'_> {
             ConstraintKind::NormalUnknownRotation,
             k - 1,
             turn_mrad - TIGHTEN,
-            &self.rotation_step(k),
+            here.dphi.clone(),
         );
         let dp_prev = previous.dp();
         let sideways_mm = braking_radius(
@@ -615,15 +629,15 @@ impl PathBuilder<'_> {
             l.acceleration.linear_m_s2 * dt * dt * MM,
             steps,
         );
-        let translation = self.translation_step(k);
+        let translation = &here.dp;
         problem.cone(
             ConstraintKind::NormalUnknownTranslation,
             k - 1,
             true,
             vec![
                 Row::with_bound(sideways_mm - TIGHTEN),
-                dot(&e1, &translation).row(),
-                dot(&e2, &translation).row(),
+                dot(&e1, translation).row(),
+                dot(&e2, translation).row(),
             ],
         );
         let approach_mm = braking_radius(
@@ -631,7 +645,7 @@ impl PathBuilder<'_> {
             l.acceleration.linear_m_s2 * dt * dt * MM,
             steps,
         );
-        let approach = Affine::constant(approach_mm - TIGHTEN).plus(&dot(&z, &translation), -1.0);
+        let approach = Affine::constant(approach_mm - TIGHTEN).plus(&dot(&z, translation), -1.0);
         problem.linear(
             ConstraintKind::NormalUnknownTranslation,
             k - 1,
@@ -647,11 +661,10 @@ impl PathBuilder<'_> {
     /// - turn: `ρ_k - u·dphi_k >= 0` with `u = r × z` (m), since the edge point moves in by
     ///   `z·(dphi × r) = dphi·(r × z)`; in QP units `u·δ` (mrad times m) is mm, and
     ///   `ρ_k = max(ε, u·dphi_prev - k α dt² |u| / 2)`.
-    fn add_edge(&self, problem: &mut ConicProblem, k: usize, edge_m: &Vector3<f64>) {
+    fn add_edge(&self, problem: &mut ConicProblem, k: usize, edge_m: &Vector3<f64>, here: &Twist) {
         let (l, s) = (self.limits, self.situation);
         let z = s.face_axis;
-        let push = Affine::constant(STILL_PER_TICK * MM - TIGHTEN)
-            .plus(&dot(&z, &self.translation_step(k)), -1.0);
+        let push = Affine::constant(STILL_PER_TICK * MM - TIGHTEN).plus(&dot(&z, &here.dp), -1.0);
         problem.linear(ConstraintKind::EdgeLoad, k - 1, true, push.row());
         let u = edge_m.cross(&z);
         let turn_mm = braking_radius(
@@ -659,7 +672,7 @@ impl PathBuilder<'_> {
             l.acceleration.angular_rad_s2 * s.dt * s.dt * u.norm() * MM,
             k as f64,
         );
-        let turn = Affine::constant(turn_mm - TIGHTEN).plus(&dot(&u, &self.rotation_step(k)), -1.0);
+        let turn = Affine::constant(turn_mm - TIGHTEN).plus(&dot(&u, &here.dphi), -1.0);
         problem.linear(ConstraintKind::EdgeLoad, k - 1, true, turn.row());
     }
 
@@ -736,19 +749,21 @@ impl PathBuilder<'_> {
         let gamma = self.gamma_rotation();
         // Joint offset of step j from q0, rad: the row of J⁻¹ times the step's twist from the
         // start, `[x_j; φ_ref,j + δ_j]`. Only steps k and k - 1 enter a barrier row.
-        let twist_from_start = |j: usize| -> (Affine3, Affine3) {
+        let twist_from_start = |j: usize| -> Twist {
             let from_start = self.references[j - 1].from_start;
             let rotation = [0, 1, 2]
                 .map(|i| Affine::constant(from_start[i] * MM).plus_term(col_delta(j, i), 1.0));
-            (self.position(j), rotation)
+            Twist {
+                dp: self.position(j),
+                dphi: rotation,
+            }
         };
         let here = twist_from_start(k);
         let before = (k > 1).then(|| twist_from_start(k - 1));
         for joint in 0..6 {
             let inv = s.jacobian_inverse.row(joint);
-            let offset_at = |twist: &(Affine3, Affine3)| {
-                Affine::default().plus(&joint_motion(&inv, &twist.0, &twist.1), 1.0 / MM)
-            };
+            let offset_at =
+                |twist: &Twist| Affine::default().plus(&joint_motion(&inv, twist), 1.0 / MM);
             let offset_here = offset_at(&here);
             let offset_before = before.as_ref().map(offset_at).unwrap_or_default();
             let offset = |j: usize| {
@@ -790,20 +805,17 @@ impl PathBuilder<'_> {
     /// down by half of what the acceleration limits allow per step,
     /// `|J⁻¹_i,t| a dt² + |J⁻¹_i,r| α dt²`, so that the rows never ask for more than the
     /// acceleration cones can give.
-    fn add_joint_speed(&self, problem: &mut ConicProblem, k: usize) {
+    fn add_joint_speed(&self, problem: &mut ConicProblem, k: usize, here: &Twist) {
         let (s, l) = (self.situation, self.limits);
         let limit = l.joints.max_speed_rad_s * s.dt * MM;
         let a_dt2 = l.acceleration.linear_m_s2 * s.dt * s.dt * MM;
         let alpha_dt2 = l.acceleration.angular_rad_s2 * s.dt * s.dt * MM;
-        let (previous_dp, previous_dphi) = (self.translation_step(0), self.rotation_step(0));
-        let (dp, dphi) = (self.translation_step(k), self.rotation_step(k));
+        let previous = self.twist(0);
         for joint in 0..6 {
             let inv = s.jacobian_inverse.row(joint);
             let (translation_gain, rotation_gain) = joint_gains(&inv);
             let per_step = translation_gain * a_dt2 + rotation_gain * alpha_dt2;
-            let previous = joint_motion(&inv, &previous_dp, &previous_dphi)
-                .constant
-                .abs();
+            let previous = joint_motion(&inv, &previous).constant.abs();
             let bound = limit.max(previous - 0.5 * k as f64 * per_step) - TIGHTEN;
             // |J⁻¹_i,t · dp| + |J⁻¹_i,r · dφ| <= |J⁻¹_i,t| v dt + |J⁻¹_i,r| w dt by
             // Cauchy-Schwarz and the speed cones: where that is below the bound the row cannot
@@ -811,7 +823,7 @@ impl PathBuilder<'_> {
             let fastest = translation_gain * s.speed_limit_ahead(l, k) * s.dt * MM
                 + rotation_gain * s.w_max_rad_s * s.dt * MM;
             let may_bind = fastest >= bound;
-            let step = joint_motion(&inv, &dp, &dphi);
+            let step = joint_motion(&inv, here);
             for sign in [1.0, -1.0] {
                 // b_k - sign (J⁻¹ u_k)_i >= 0
                 let row = Affine::default().plus(&step, -sign).plus_constant(bound);
@@ -823,14 +835,10 @@ impl PathBuilder<'_> {
 
 /// Joint motion to first order for one row of `J⁻¹` and a twist `[dp; dφ]` given as
 /// expressions: `Σ_i J⁻¹_i dp_i + J⁻¹_(3+i) dφ_i`, in the twist's units (mm and mrad give mrad).
-fn joint_motion(
-    inv: &impl std::ops::Index<usize, Output = f64>,
-    translation: &Affine3,
-    rotation: &Affine3,
-) -> Affine {
+fn joint_motion(inv: &impl std::ops::Index<usize, Output = f64>, twist: &Twist) -> Affine {
     (0..3).fold(Affine::default(), |acc, i| {
-        acc.plus(&translation[i], inv[i])
-            .plus(&rotation[i], inv[3 + i])
+        acc.plus(&twist.dp[i], inv[i])
+            .plus(&twist.dphi[i], inv[3 + i])
     })
 }
 
@@ -850,9 +858,9 @@ fn braking_radius(previous: f64, per_step: f64, steps: f64) -> f64 {
 }
 
 /// Adds `(radius, e) ∈ SOC`, always solved.
-fn cone(problem: &mut ConicProblem, kind: ConstraintKind, step: usize, radius: f64, e: &Affine3) {
+fn cone(problem: &mut ConicProblem, kind: ConstraintKind, step: usize, radius: f64, e: Affine3) {
     let mut rows = vec![Row::with_bound(radius)];
-    rows.extend(e.iter().map(Affine::row));
+    rows.extend(e.into_iter().map(Affine::row));
     problem.cone(kind, step, true, rows);
 }
 
