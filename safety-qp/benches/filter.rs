@@ -1,5 +1,9 @@
 //! Latency of the tick filter, the chunk filter and the verifier, with the raw Clarabel solve
-//! of the same problems beside them (overhead ratio = filter time / raw solve time).
+//! of the same problems beside them (overhead ratio = filter time / raw solve time). Two
+//! chunks: a synthetic descent onto a flat skin (identity Jacobian, far from every joint
+//! limit), and a scan chunk recorded from a lock-step session (`scan_chunk_request.json`: task
+//! 4, in contact and scanning, the UR7e's own Jacobian), whose lateral-force cones,
+//! scanning-force rows and joint-speed rows can all bind.
 //!
 //! `cargo bench -p safety-qp`. Criterion prints medians; the p99 lines are ours, from the same
 //! closures timed again sample by sample.
@@ -69,6 +73,14 @@ fn benches(c: &mut Criterion) {
     let chunk = down_chunk([0.0, 0.0, common::SKIN_Z + 0.01], -0.002);
     let (chunk_qp, chunk_settings) = filter.chunk_qp(&chunk_state, &chunk).unwrap();
     let mut chunk_raw = raw_solver(&chunk_qp, &chunk_settings);
+    let scan: FilterRequest =
+        serde_json::from_str(include_str!("scan_chunk_request.json")).expect("recorded request");
+    let Nominal::Chunk(scan_chunk) = &scan.nominal else {
+        panic!("the recorded request holds a chunk")
+    };
+    let mut scan_filter = SafetyFilter::new(scan.limits.clone(), scan.settings.clone()).unwrap();
+    let (scan_qp, scan_settings) = scan_filter.chunk_qp(&scan.state, scan_chunk).unwrap();
+    let mut scan_raw = raw_solver(&scan_qp, &scan_settings);
 
     c.bench_function("tick filter (solve)", |b| {
         b.iter(|| black_box(filter.tick(&state, &unsafe_step)))
@@ -90,6 +102,12 @@ fn benches(c: &mut Criterion) {
     group.bench_function("chunk raw clarabel solve", |b| {
         b.iter(|| black_box(raw_solve(&mut chunk_raw)))
     });
+    group.bench_function("scan chunk filter (recorded)", |b| {
+        b.iter(|| black_box(scan_filter.chunk(&scan.state, scan_chunk)))
+    });
+    group.bench_function("scan chunk raw clarabel solve", |b| {
+        b.iter(|| black_box(raw_solve(&mut scan_raw)))
+    });
     group.finish();
 
     let (tick_med, tick_p99) = percentiles(2000, || {
@@ -107,6 +125,12 @@ fn benches(c: &mut Criterion) {
     let (chunk_raw_med, chunk_raw_p99) = percentiles(200, || {
         black_box(raw_solve(&mut chunk_raw));
     });
+    let (scan_med, scan_p99) = percentiles(100, || {
+        black_box(scan_filter.chunk(&scan.state, scan_chunk));
+    });
+    let (scan_raw_med, scan_raw_p99) = percentiles(100, || {
+        black_box(raw_solve(&mut scan_raw));
+    });
     println!("\nsummary (microseconds)         median        p99");
     println!("tick filter (solve)        {tick_med:10.1} {tick_p99:10.1}");
     println!(
@@ -118,6 +142,13 @@ fn benches(c: &mut Criterion) {
     println!(
         "chunk raw clarabel         {chunk_raw_med:10.1} {chunk_raw_p99:10.1}   overhead ratio {:.2}",
         chunk_med / chunk_raw_med
+    );
+    println!("scan chunk filter (recorded) {scan_med:10.1} {scan_p99:10.1}");
+    println!(
+        "scan chunk raw clarabel    {scan_raw_med:10.1} {scan_raw_p99:10.1}   overhead ratio {:.2}   ({} rows, {} variables)",
+        scan_med / scan_raw_med,
+        scan_qp.a.m,
+        scan_qp.a.n
     );
 }
 
