@@ -84,6 +84,12 @@ pub fn run_monitored_with(
 ) -> Result<Monitored, String> {
     let scene = supervisor::scene::Scene::from_config(&config, &hw_ur7e::ProbeTool::default())
         .map_err(|e| e.to_string())?;
+    // In lock-step the twin runs only while the supervisor waits, in bursts: the monitor samples
+    // as fast as it can so that it sees every state. On the twin's own clock it steps every
+    // 2 ms, so sampling every 1 ms still sees each state, and leaves the cores to the twin's
+    // sender and the driver's reader, whose 10 ms freshness limit a spinning monitor on two
+    // cores can break.
+    let pause = (!config.robot.lock_step).then(|| std::time::Duration::from_millis(1));
     let mut patient = scene.patient.clone();
     if let Some(m) = options.sudden_motion {
         patient.add_sudden_motion(m);
@@ -139,7 +145,10 @@ pub fn run_monitored_with(
                     None => window = Some((s.time_s, p)),
                     _ => {}
                 }
-                std::thread::yield_now();
+                match pause {
+                    Some(pause) => std::thread::sleep(pause),
+                    None => std::thread::yield_now(),
+                }
             }
             peaks
         });
