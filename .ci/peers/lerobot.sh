@@ -16,8 +16,12 @@ USVLA="$CARGO_TARGET_DIR/release/usvla"
 
 venv="${LEROBOT_VENV:-/var/tmp/usvla-lerobot-venv}"
 python312=""
+# A pyenv shim named python3.12 exists even where that version is not selected: take the first
+# candidate that really runs Python 3.12.
 for candidate in python3.12 "${PYENV_ROOT:-/root/.pyenv}"/versions/3.12*/bin/python3.12; do
-  if command -v "$candidate" > /dev/null 2>&1; then python312="$candidate"; break; fi
+  if "$candidate" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 12))' > /dev/null 2>&1; then
+    python312="$candidate"; break
+  fi
 done
 if [ -z "$python312" ]; then
   echo "lerobot peer: no Python 3.12 on this machine (lerobot 0.6.1 requires it)" >&2
