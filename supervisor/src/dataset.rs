@@ -305,20 +305,10 @@ pub fn export_log(
     }
     let task = task_of(log)?;
     let log_sha256 = file_sha256(log).map_err(|e| unreadable(e.to_string()))?;
-    writer
-        .begin_episode(&task)
-        .map_err(|source| ExportError::Dataset {
-            path: log.to_path_buf(),
-            source,
-        })?;
+    writer.begin_episode(&task).map_err(dataset_error(log))?;
     match write_frames(writer, log) {
         Ok((frames, ticks_skipped)) => {
-            let summary = writer
-                .end_episode()
-                .map_err(|source| ExportError::Dataset {
-                    path: log.to_path_buf(),
-                    source,
-                })?;
+            let summary = writer.end_episode().map_err(dataset_error(log))?;
             Ok(ExportedEpisode {
                 episode_index: summary.episode_index,
                 frames,
@@ -371,55 +361,41 @@ fn task_of(log: &Path) -> Result<String, ExportError> {
 /// ticks skipped.
 fn write_frames(writer: &mut DatasetWriter, log: &Path) -> Result<(u64, u64), ExportError> {
     let mut images = LatestImages::default();
-    let mut frames = 0u64;
-    let mut skipped = 0u64;
-    let mut failure: Option<ExportError> = None;
+    let (mut frames, mut skipped) = (0u64, 0u64);
     let bad = |reason: String| ExportError::BadRecord {
         path: log.to_path_buf(),
         reason,
     };
+    // One scan tick: a frame where it sent a target and every image has been logged.
+    let mut take = |record: StoredRecord| -> Result<(), ExportError> {
+        match record {
+            StoredRecord::Entry(Entry::Image { topic, image }) => {
+                images.update(&topic, &image).map_err(bad)
+            }
+            StoredRecord::Entry(Entry::Tick(tick)) if tick.supervisor_state == "scan" => {
+                let facts = frame_of(&tick, &images).map_err(bad)?;
+                match facts.as_ref().and_then(|f| f.values(&images)) {
+                    Some(values) => {
+                        writer.push_frame(&values).map_err(dataset_error(log))?;
+                        frames += 1;
+                    }
+                    None => skipped += 1,
+                }
+                Ok(())
+            }
+            _ => Ok(()),
+        }
+    };
+    let mut failure: Option<ExportError> = None;
     read_records(
         log,
         DEFAULT_RECORD_LIMIT,
-        |visit| {
-            let step = match visit.record {
-                Ok(StoredRecord::Entry(Entry::Image { topic, image })) => {
-                    images.update(&topic, &image).map_err(bad)
-                }
-                Ok(StoredRecord::Entry(Entry::Tick(tick))) if tick.supervisor_state == "scan" => {
-                    match frame_of(&tick, &images).map_err(bad) {
-                        Ok(Some(frame)) => {
-                            let values = frame.values(&images);
-                            match values {
-                                Some(values) => writer
-                                    .push_frame(&values)
-                                    .map(|()| frames += 1)
-                                    .map_err(|source| ExportError::Dataset {
-                                        path: log.to_path_buf(),
-                                        source,
-                                    }),
-                                None => {
-                                    skipped += 1;
-                                    Ok(())
-                                }
-                            }
-                        }
-                        Ok(None) => {
-                            skipped += 1;
-                            Ok(())
-                        }
-                        Err(e) => Err(e),
-                    }
-                }
-                _ => Ok(()),
-            };
-            match step {
-                Ok(()) => ControlFlow::Continue(()),
-                Err(e) => {
-                    failure = Some(e);
-                    ControlFlow::Break(())
-                }
+        |visit| match visit.record.map(&mut take) {
+            Ok(Err(e)) => {
+                failure = Some(e);
+                ControlFlow::Break(())
             }
+            _ => ControlFlow::Continue(()),
         },
         |_| ControlFlow::Continue(()),
     )
@@ -433,6 +409,14 @@ fn write_frames(writer: &mut DatasetWriter, log: &Path) -> Result<(u64, u64), Ex
         });
     }
     Ok((frames, skipped))
+}
+
+/// Wraps the writer's error with the log being exported.
+fn dataset_error(log: &Path) -> impl Fn(DatasetError) -> ExportError + '_ {
+    move |source| ExportError::Dataset {
+        path: log.to_path_buf(),
+        source,
+    }
 }
 
 /// The non-image values of one frame.

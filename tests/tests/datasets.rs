@@ -55,6 +55,15 @@ fn displaced_ticks(log: &Path) -> (u64, u64) {
     (ticks, displaced)
 }
 
+/// The one audit log a recording kept in `logs`.
+fn kept_log(logs: &Path) -> PathBuf {
+    std::fs::read_dir(logs)
+        .expect("logs kept")
+        .map(|e| e.expect("entry").path())
+        .find(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .expect("one log")
+}
+
 /// Every file under `root` with its bytes, by relative path.
 fn contents(root: &Path) -> Vec<(PathBuf, Vec<u8>)> {
     let mut out = Vec::new();
@@ -124,11 +133,7 @@ fn a_recorded_demonstration_is_a_dataset_with_one_frame_per_scan_tick_and_replay
     );
     let inspected = lerobot_dataset::inspect(&first).expect("the dataset reads back");
     assert_eq!((inspected.episodes, inspected.frames), (1, report.frames));
-    let log = std::fs::read_dir(&logs)
-        .expect("logs kept")
-        .map(|e| e.expect("entry").path())
-        .find(|p| p.extension().is_some_and(|x| x == "mcap"))
-        .expect("one log");
+    let log = kept_log(&logs);
     let (ticks, images) = scan_ticks_and_images(&log);
     assert!(ticks > 0);
     assert_eq!(report.frames, ticks, "one frame per scan tick");
@@ -235,11 +240,7 @@ fn a_perturbed_demonstration_still_reaches_the_view_and_records_the_experts_own_
         "the expert recovers: {:?}",
         report.dropped
     );
-    let log = std::fs::read_dir(&logs)
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .find(|p| p.extension().is_some_and(|x| x == "mcap"))
-        .expect("one log");
+    let log = kept_log(&logs);
     // Where a bump is on, the target sent (the plan's target plus the bump) is off the plan's
     // own target, which the dataset records as the action. A 5 mm bump is above 1 mm while
     // sin² > 0.2, 70% of its 1.5 s (16 ticks), and one starts every 3.5-5.5 s: a scan of

@@ -82,13 +82,11 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<ExitCode> {
         args.subject,
         args.policy
     );
-    let factory =
-        |spec: &str| crate::commands::policy::policy_from_spec(spec).map_err(|e| format!("{e:#}"));
     let options = SetupOptions {
         rerun_connect: args.rerun_connect.clone(),
         ..SetupOptions::default()
     };
-    let prepared = prepare(config, &factory, Box::new(operator), &options)?;
+    let prepared = prepare(config, &super::policy_factory, Box::new(operator), &options)?;
     let audit_path = prepared.audit_path.clone();
     let report = supervisor::session::run(prepared.parts)?;
     if let Some(twin) = prepared.twin {

@@ -4,7 +4,6 @@
 
 use anyhow::{Context, bail};
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
 use std::process::ExitCode;
 use supervisor::evaluation::{self, EvalPlan};
@@ -58,10 +57,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
     if !(args.max_scan_s.is_finite() && args.max_scan_s > 0.0 && args.max_scan_s <= 3600.0) {
         bail!("--max-scan-s must be in (0, 3600]");
     }
-    let parallel = args
-        .jobs
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
-        .clamp(1, 64);
+    let parallel = super::jobs(args.jobs);
     let plan = EvalPlan {
         policy: args.policy.clone(),
         tasks: args.tasks.clone(),
@@ -72,17 +68,9 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
         max_scan_s: args.max_scan_s,
     };
     let total = plan.tasks.len() * plan.subjects.len() * plan.trials as usize;
-    let bar = ProgressBar::new(total as u64);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{bar:40} {pos}/{len} trials, {elapsed} elapsed, eta {eta} {msg}",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    let factory =
-        |spec: &str| crate::commands::policy::policy_from_spec(spec).map_err(|e| format!("{e:#}"));
+    let bar = super::progress_bar(total, "trials");
     let started = std::time::Instant::now();
-    let results = evaluation::run(&plan, &factory, &|r| {
+    let results = evaluation::run(&plan, &super::policy_factory, &|r| {
         bar.set_message(format!(
             "task {} {} trial {}: {}",
             r.task,

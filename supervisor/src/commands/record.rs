@@ -1,9 +1,7 @@
 //! `usvla record`: expert demonstrations in the virtual patient as a LeRobot v3.0 dataset,
 //! through the full stack, in parallel, with a progress bar.
 
-use anyhow::bail;
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
 use std::process::ExitCode;
 use supervisor::recording::{self, RecordPlan};
@@ -59,10 +57,7 @@ pub struct RecordArgs {
 
 /// Records the demonstrations.
 pub fn run(args: &RecordArgs) -> anyhow::Result<ExitCode> {
-    let jobs = args
-        .jobs
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
-        .clamp(1, 64);
+    let jobs = super::jobs(args.jobs);
     let plan = RecordPlan {
         policy: args.policy.clone(),
         tasks: args.tasks.clone(),
@@ -83,23 +78,9 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<ExitCode> {
         ),
     };
     plan.validate()?;
-    if args.out.exists() {
-        bail!(
-            "{} exists: give a new dataset directory",
-            args.out.display()
-        );
-    }
     let total = plan.episodes().len();
-    let bar = ProgressBar::new(total as u64);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{bar:40} {pos}/{len} sessions, {elapsed} elapsed, eta {eta} {msg}",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    let factory =
-        |spec: &str| crate::commands::policy::policy_from_spec(spec).map_err(|e| format!("{e:#}"));
-    let report = recording::record(&plan, &factory, &|episode, result| {
+    let bar = super::progress_bar(total, "sessions");
+    let report = recording::record(&plan, &super::policy_factory, &|episode, result| {
         bar.set_message(format!(
             "task {} {} start {}: {}",
             episode.task,

@@ -31,14 +31,12 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         config.operator.auto_start,
         config.operator.auto_acknowledge_s,
     );
-    let factory =
-        |spec: &str| crate::commands::policy::policy_from_spec(spec).map_err(|e| format!("{e:#}"));
     let options = SetupOptions {
         config_text: Some(text),
         rerun_connect: args.rerun_connect.clone(),
         ..SetupOptions::default()
     };
-    let prepared = prepare(config, &factory, Box::new(operator), &options)?;
+    let prepared = prepare(config, &super::policy_factory, Box::new(operator), &options)?;
     let audit_path = prepared.audit_path.clone();
     let report = supervisor::session::run(prepared.parts)?;
     if let Some(twin) = prepared.twin {
