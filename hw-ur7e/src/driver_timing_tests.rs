@@ -188,8 +188,8 @@ fn driver_works_over_protocol_v1_at_125_hz() {
     assert!(driver.fault().is_none(), "{:?}", driver.fault());
 }
 
-#[test]
-fn a_gated_lock_step_clock_runs_only_as_far_as_asked() {
+/// A lock-step twin whose clock moves only as the driver's ticks ask, and its driver.
+fn gated_lock_step() -> (Twin, Driver) {
     let twin = Twin::start(TwinConfig::ephemeral(Clock::LockStep), Box::new(FreeSpace)).unwrap();
     let driver = Driver::connect(DriverConfig {
         tick_sync: true,
@@ -197,6 +197,12 @@ fn a_gated_lock_step_clock_runs_only_as_far_as_asked() {
         ..config(&twin)
     })
     .unwrap();
+    (twin, driver)
+}
+
+#[test]
+fn a_gated_lock_step_clock_runs_only_as_far_as_asked() {
+    let (twin, driver) = gated_lock_step();
     // Connecting moved the gate one state at a time until READY; then the clock holds.
     let held = driver.state().unwrap().timestamp_s;
     std::thread::sleep(Duration::from_millis(200));
@@ -312,13 +318,7 @@ fn measurement_age_is_monotonic_time_since_receipt_in_real_time() {
 
 #[test]
 fn measurement_age_is_robot_time_in_lock_step() {
-    let twin = Twin::start(TwinConfig::ephemeral(Clock::LockStep), Box::new(FreeSpace)).unwrap();
-    let driver = Driver::connect(DriverConfig {
-        tick_sync: true,
-        clock_gate: true,
-        ..config(&twin)
-    })
-    .unwrap();
+    let (_twin, driver) = gated_lock_step();
     // The clock is held: wall time passing does not age the newest state.
     let held = driver.state().unwrap();
     std::thread::sleep(Duration::from_millis(100));
