@@ -18,7 +18,8 @@
 //! (building a session from its config), [`evaluation`] (the paper's protocol over many
 //! sessions), [`dataset`] (sessions as LeRobot dataset episodes), [`recording`] (`usvla
 //! record`: expert demonstrations in the virtual patient), [`perturbation`] (seeded bumps of
-//! the executed targets for recovery demonstrations).
+//! the executed targets for recovery demonstrations), [`risk`] (the hazard analysis traced to code
+//! and tests, and the SOUP list).
 //!
 //! This crate must never send the arm anything but a `safety_qp::VerifiedCommand` (the driver's
 //! motion API takes nothing else), never keep moving when the audit log refuses a record, and
@@ -36,6 +37,7 @@ pub mod operator;
 pub mod perturbation;
 pub mod recording;
 pub mod registration;
+pub mod risk;
 pub mod scene;
 pub mod sensors;
 pub mod session;
