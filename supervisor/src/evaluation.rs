@@ -5,6 +5,7 @@
 
 use crate::config::SessionConfig;
 use crate::operator::ScriptedOperator;
+use crate::plot::{Axis, Figure, PALETTE, PlotError, Series, Style};
 use crate::setup::{PolicyFactory, SetupOptions, prepare};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -309,97 +310,61 @@ pub fn markdown_table(policy: &str, results: &[TrialResult]) -> String {
     )
 }
 
-/// Line colours of tasks 1-5 in the plot (RGB).
-pub const TASK_COLOURS: [[u8; 3]; 5] = [
-    [31, 119, 180],
-    [255, 127, 14],
-    [44, 160, 44],
-    [214, 39, 40],
-    [148, 103, 189],
-];
-
-/// A PNG plot: x the timestep, y the fraction of a task's trials that had succeeded by then;
-/// one step curve per task in [`TASK_COLOURS`]; grid lines every 10% and every 100 timesteps.
-pub fn plot_png(results: &[TrialResult], path: &Path) -> Result<(), String> {
-    const W: usize = 800;
-    const H: usize = 500;
-    const M: usize = 50;
-    let mut img = vec![255u8; W * H * 3];
+/// The plot's figure: x the timestep, y the percentage of a task's trials that had succeeded
+/// by then; one step curve per task, named with its successes.
+pub fn success_figure(results: &[TrialResult]) -> Figure {
     let max_t = results
         .iter()
         .map(|r| r.timesteps)
         .max()
         .unwrap_or(1)
         .max(1) as f64;
-    let x_of = |t: f64| M + ((t / max_t) * (W - 2 * M) as f64) as usize;
-    let y_of = |rate: f64| H - M - (rate.clamp(0.0, 1.0) * (H - 2 * M) as f64) as usize;
-    let mut put = |x: usize, y: usize, c: [u8; 3]| {
-        if x < W && y < H {
-            img[(y * W + x) * 3..(y * W + x) * 3 + 3].copy_from_slice(&c);
-        }
-    };
-    let grey = [210, 210, 210];
-    for k in 0..=10 {
-        let y = y_of(k as f64 / 10.0);
-        for x in M..W - M {
-            put(x, y, grey);
-        }
-    }
-    let mut t = 0.0;
-    while t <= max_t {
-        let x = x_of(t);
-        for y in M..H - M {
-            put(x, y, grey);
-        }
-        t += 100.0;
-    }
-    for x in M..W - M {
-        put(x, H - M, [0, 0, 0]);
-    }
-    for y in M..=H - M {
-        put(M, y, [0, 0, 0]);
-    }
-    for summary in summarise(results) {
-        let colour = TASK_COLOURS[(usize::from(summary.task).max(1) - 1) % 5];
-        let mut times: Vec<f64> = results
-            .iter()
-            .filter(|r| r.task == summary.task && r.success)
-            .map(|r| r.timesteps as f64)
-            .collect();
-        times.sort_by(f64::total_cmp);
-        let n = summary.trials.max(1) as f64;
-        let (mut px, mut py) = (x_of(0.0), y_of(0.0));
-        for (k, t) in times.iter().enumerate() {
-            let x = x_of(*t);
-            for xx in px..=x {
-                for w in 0..2 {
-                    put(xx, py + w, colour);
-                }
+    let series = summarise(results)
+        .into_iter()
+        .map(|summary| {
+            let mut times: Vec<f64> = results
+                .iter()
+                .filter(|r| r.task == summary.task && r.success)
+                .map(|r| r.timesteps as f64)
+                .collect();
+            times.sort_by(f64::total_cmp);
+            let n = summary.trials.max(1) as f64;
+            let mut points = vec![(0.0, 0.0)];
+            points.extend(
+                times
+                    .iter()
+                    .enumerate()
+                    .map(|(k, t)| (*t, 100.0 * (k + 1) as f64 / n)),
+            );
+            points.push((max_t, 100.0 * times.len() as f64 / n));
+            Series {
+                name: format!(
+                    "task {} ({} of {})",
+                    summary.task,
+                    times.len(),
+                    summary.trials
+                ),
+                colour: PALETTE[(usize::from(summary.task).max(1) - 1) % PALETTE.len()],
+                style: Style::Step,
+                points,
             }
-            let y = y_of((k + 1) as f64 / n);
-            for yy in y..=py {
-                for w in 0..2 {
-                    put(x + w, yy, colour);
-                }
-            }
-            (px, py) = (x, y);
-        }
-        for xx in px..=x_of(max_t) {
-            for w in 0..2 {
-                put(xx, py + w, colour);
-            }
-        }
+        })
+        .collect();
+    Figure {
+        title: "Trials succeeded by each timestep, per task".into(),
+        x: Axis::new("timestep", "15 Hz ticks").with_range(0.0, max_t),
+        y: Axis::new("trials succeeded", "%").with_range(0.0, 100.0),
+        series,
+        limits: Vec::new(),
     }
-    let file = std::fs::File::create(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), W as u32, H as u32);
-    encoder.set_color(png::ColorType::Rgb);
-    encoder.set_depth(png::BitDepth::Eight);
-    let mut writer = encoder
-        .write_header()
-        .map_err(|e| format!("{}: {e}", path.display()))?;
-    writer
-        .write_image_data(&img)
-        .map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// Size of the PNG plot, px.
+pub const PLOT_SIZE: (u32, u32) = (960, 560);
+
+/// Writes [`success_figure`] as a PNG of [`PLOT_SIZE`].
+pub fn plot_png(results: &[TrialResult], path: &Path) -> Result<(), PlotError> {
+    success_figure(results).write_png(path, PLOT_SIZE.0, PLOT_SIZE.1)
 }
 
 #[cfg(test)]
@@ -445,13 +410,55 @@ mod tests {
     }
 
     #[test]
-    fn the_plot_is_a_png() {
+    fn the_plot_has_a_title_labelled_axes_and_a_legend_entry_per_task() {
+        let results = [
+            result(1, true, 100),
+            result(1, false, 300),
+            result(4, true, 300),
+        ];
+        let figure = success_figure(&results);
+        assert_eq!(figure.x.title(), "timestep (15 Hz ticks)");
+        assert_eq!(figure.y.title(), "trials succeeded (%)");
+        let names: Vec<&str> = figure.series.iter().map(|s| s.name.as_str()).collect();
+        assert_eq!(names, ["task 1 (1 of 2)", "task 4 (1 of 1)"]);
+        assert_eq!(figure.series[0].points.last(), Some(&(300.0, 50.0)));
         let dir = std::env::temp_dir().join(format!("usvla-plot-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("plot.png");
-        plot_png(&[result(1, true, 100), result(4, true, 300)], &path).unwrap();
-        let bytes = std::fs::read(&path).unwrap();
-        assert_eq!(&bytes[1..4], b"PNG");
+        plot_png(&results, &path).unwrap();
+        let decoder =
+            png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&path).unwrap()));
+        let mut reader = decoder.read_info().unwrap();
+        let mut pixels = vec![0; reader.output_buffer_size().unwrap()];
+        let info = reader.next_frame(&mut pixels).unwrap();
+        assert_eq!((info.width, info.height), PLOT_SIZE);
+        let w = info.width as usize;
+        let at = |x: usize, y: usize| {
+            [
+                pixels[(y * w + x) * 3],
+                pixels[(y * w + x) * 3 + 1],
+                pixels[(y * w + x) * 3 + 2],
+            ]
+        };
+        let count = |xs: std::ops::Range<usize>, ys: std::ops::Range<usize>, c: [u8; 3]| {
+            ys.flat_map(|y| xs.clone().map(move |x| (x, y)))
+                .filter(|&(x, y)| at(x, y) == c)
+                .count()
+        };
+        let (w, h) = (PLOT_SIZE.0 as usize, PLOT_SIZE.1 as usize);
+        // Title band, x-axis label band, y-axis label band: black glyphs.
+        assert!(count(0..w, 0..30, [0, 0, 0]) > 200, "title");
+        assert!(count(0..w, h - 30..h, [0, 0, 0]) > 200, "x-axis label");
+        assert!(count(0..30, 0..h, [0, 0, 0]) > 200, "y-axis label");
+        // The legend's swatches in the tasks' colours, right of the curves' end.
+        assert!(
+            count(w - 260..w, 30..h / 2, PALETTE[0]) > 20,
+            "task 1 in the legend"
+        );
+        assert!(
+            count(w - 260..w, 30..h / 2, PALETTE[3]) > 20,
+            "task 4 in the legend"
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -18,7 +18,7 @@
 //! (building a session from its config), [`evaluation`] (the paper's protocol over many
 //! sessions), [`dataset`] (sessions as LeRobot dataset episodes), [`recording`] (`usvla
 //! record`: expert demonstrations in the virtual patient), [`perturbation`] (seeded bumps of
-//! the executed targets for recovery demonstrations).
+//! the executed targets for recovery demonstrations), [`plot`] (figures as SVG and PNG).
 //!
 //! This crate must never send the arm anything but a `safety_qp::VerifiedCommand` (the driver's
 //! motion API takes nothing else), never keep moving when the audit log refuses a record, and
@@ -34,6 +34,7 @@ pub mod motion;
 pub mod offload;
 pub mod operator;
 pub mod perturbation;
+pub mod plot;
 pub mod recording;
 pub mod registration;
 pub mod scene;

@@ -106,8 +106,32 @@ fn eval_writes_json_a_table_and_a_plot() {
     assert_eq!(results["trials"].as_array().unwrap().len(), 2);
     let table = std::fs::read_to_string(json.with_extension("md")).unwrap();
     assert!(table.starts_with("| Policy |"), "{table}");
-    let png = std::fs::read(json.with_extension("png")).unwrap();
-    assert_eq!(&png[1..4], b"PNG");
+    // The plot has its title, axis labels, tick labels and a legend entry per task drawn.
+    let file = std::fs::File::open(json.with_extension("png")).unwrap();
+    let mut png = png::Decoder::new(std::io::BufReader::new(file))
+        .read_info()
+        .unwrap();
+    let mut pixels = vec![0; png.output_buffer_size().unwrap()];
+    let info = png.next_frame(&mut pixels).unwrap();
+    let (w, h) = (info.width as usize, info.height as usize);
+    let count = |xs: std::ops::Range<usize>, ys: std::ops::Range<usize>, rgb: [u8; 3]| {
+        ys.flat_map(|y| xs.clone().map(move |x| (x, y)))
+            .filter(|&(x, y)| pixels[(y * w + x) * 3..(y * w + x) * 3 + 3] == rgb)
+            .count()
+    };
+    let black = [0, 0, 0];
+    assert!(count(0..w, 0..30, black) > 200, "title");
+    assert!(count(0..w, h - 30..h, black) > 200, "x-axis label");
+    assert!(count(0..30, 0..h, black) > 200, "y-axis label");
+    assert!(count(30..90, 30..h - 30, black) > 100, "y tick labels");
+    assert!(count(0..w, h - 60..h - 30, black) > 100, "x tick labels");
+    for task in [1, 4] {
+        let colour = supervisor::plot::PALETTE[task - 1];
+        assert!(
+            count(w - 260..w, 30..h / 2, colour) > 20,
+            "task {task} in the legend"
+        );
+    }
     std::fs::remove_dir_all(&dir).ok();
 }
 

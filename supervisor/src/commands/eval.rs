@@ -103,7 +103,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
     let md = args.out.with_extension("md");
     std::fs::write(&md, &table).with_context(|| format!("cannot write {}", md.display()))?;
     let png = args.out.with_extension("png");
-    evaluation::plot_png(&results, &png).map_err(|e| anyhow::anyhow!(e))?;
+    evaluation::plot_png(&results, &png)?;
     println!("{table}");
     println!(
         "{total} trials in {wall_s:.1} s wall for {robot_s:.1} s robot time ({:.1}x real time over {parallel} jobs)",
