@@ -550,6 +550,12 @@ impl SessionConfig {
         self.effective_limits().map(|_| ())
     }
 
+    /// Whether the session runs in a twin (embedded, or a robot marked `is_twin`), so that the
+    /// simulation's ground truth scores it.
+    pub fn has_ground_truth(&self) -> bool {
+        self.robot.connect == Connect::EmbeddedTwin || self.robot.is_twin
+    }
+
     /// The instruction the policy is given.
     pub fn instruction(&self) -> String {
         match &self.task.instruction {

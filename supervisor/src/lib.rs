@@ -18,12 +18,14 @@
 //! (building a session from its config), [`evaluation`] (the paper's protocol over many
 //! sessions), [`dataset`] (sessions as LeRobot dataset episodes), [`recording`] (`usvla
 //! record`: expert demonstrations in the virtual patient), [`perturbation`] (seeded bumps of
-//! the executed targets for recovery demonstrations), [`plot`] (figures as SVG and PNG).
+//! the executed targets for recovery demonstrations), [`plot`] (figures as SVG and PNG),
+//! [`audit_report`] (`usvla audit report`: a session's HTML page for the trial record).
 //!
 //! This crate must never send the arm anything but a `safety_qp::VerifiedCommand` (the driver's
 //! motion API takes nothing else), never keep moving when the audit log refuses a record, and
 //! never let a policy, a sensor or an operator block the tick loop.
 
+pub mod audit_report;
 pub mod chunks;
 pub mod config;
 pub mod dataset;

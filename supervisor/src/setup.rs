@@ -231,7 +231,8 @@ pub fn prepare(
     for attachment in attachments(&config, &limits, options)? {
         writer.attach(attachment).map_err(|e| err("audit", e))?;
     }
-    let truth = (twin.is_some() || config.robot.is_twin)
+    let truth = config
+        .has_ground_truth()
         .then(|| GroundTruth::new(scene.patient.clone(), scene.task.clone()));
     Ok(Prepared {
         twin,

@@ -32,6 +32,21 @@ pub enum SupervisorState {
 }
 
 impl SupervisorState {
+    /// Every state, in the session's order.
+    pub const ALL: [SupervisorState; 11] = [
+        Self::Idle,
+        Self::Preflight,
+        Self::Survey,
+        Self::Approach,
+        Self::Contact,
+        Self::Scan,
+        Self::Hold,
+        Self::Retract,
+        Self::Done,
+        Self::Fault,
+        Self::SafeStop,
+    ];
+
     /// Name as logged.
     pub fn name(self) -> &'static str {
         match self {

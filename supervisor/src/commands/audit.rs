@@ -1,7 +1,9 @@
-//! `usvla audit verify|replay|recover|summary|export|keygen` (DESIGN.md section 9).
+//! `usvla audit verify|replay|recover|summary|report|export|fingerprint|keygen` (DESIGN.md
+//! section 9).
 //!
 //! Every command prints JSON on stdout and a one-line verdict on stderr. Exit codes: 0 success
-//! (verified; recovered without a cut; summary of a complete file; key written), 3 a verify
+//! (verified; recovered without a cut; summary of a complete file; report of a verified
+//! session; key written), 3 a verify
 //! failure (tampered or corrupt), 4 incomplete (truncated, recovered with a cut, no session
 //! end, refused records), 2 an error (file missing, bad key) or bad usage.
 
@@ -52,6 +54,27 @@ pub enum AuditCommand {
     Summary {
         /// The session file.
         file: PathBuf,
+    },
+    /// A self-contained HTML report of one session for the trial record: subject and operator
+    /// pseudonyms, task, UTC start, state timeline, success and timesteps, force, tilt and
+    /// speed against their limits, the filter's interventions and fallbacks, faults, operator
+    /// actions, ultrasound frames at contact, target and end, and the verification of the
+    /// hash chain and signatures with the key's fingerprint. Views offline, prints to PDF. A
+    /// tampered or truncated log still gets a report, whose banner says so. Exit 0 verified,
+    /// 3 failed (tampered or corrupt), 4 incomplete.
+    Report {
+        /// The session file (.mcap).
+        file: PathBuf,
+        /// The HTML file to write (must not exist).
+        #[arg(long, value_name = "REPORT.html")]
+        out: PathBuf,
+        /// Public key file (hex) the session must be signed with, as for `verify`: the only
+        /// proof of who wrote the log.
+        #[arg(long)]
+        public_key: Option<PathBuf>,
+        /// Cap on one record's length, bytes.
+        #[arg(long, default_value_t = audit_logs::reader::DEFAULT_RECORD_LIMIT)]
+        record_limit: usize,
     },
     /// Export sessions. `--rerun OUT.rrd` (one session): a Rerun recording with the TCP path,
     /// nominal and filtered chunk trajectories, probe and body surface in 3D, images, force,
@@ -105,15 +128,7 @@ pub fn run(command: AuditCommand) -> Result<ExitCode> {
             public_key,
             record_limit,
         } => {
-            let key = public_key
-                .map(|p| audit_logs::load_public_key(&p))
-                .transpose()
-                .context("loading the public key")?;
-            let options = audit_logs::VerifyOptions {
-                public_key: key,
-                record_limit,
-                ..Default::default()
-            };
+            let options = verify_options(public_key, record_limit)?;
             let report = audit_logs::verify(&file, &options)?;
             super::print_json(&report)?;
             eprintln!("{}", report.message);
@@ -170,6 +185,12 @@ pub fn run(command: AuditCommand) -> Result<ExitCode> {
                 None => Ok(ExitCode::SUCCESS),
             }
         }
+        AuditCommand::Report {
+            file,
+            out,
+            public_key,
+            record_limit,
+        } => report(&file, &out, verify_options(public_key, record_limit)?),
         AuditCommand::Export {
             files,
             rerun,
@@ -212,6 +233,57 @@ pub fn run(command: AuditCommand) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
     }
+}
+
+/// What `verify` checks with: the pinned public key, if given, and the record cap.
+fn verify_options(
+    public_key: Option<PathBuf>,
+    record_limit: usize,
+) -> Result<audit_logs::VerifyOptions> {
+    let key = public_key
+        .map(|p| audit_logs::load_public_key(&p))
+        .transpose()
+        .context("loading the public key")?;
+    Ok(audit_logs::VerifyOptions {
+        public_key: key,
+        record_limit,
+        ..Default::default()
+    })
+}
+
+/// Writes the HTML report of `file` to `out` (`usvla audit report`); the exit code is the
+/// session's verdict.
+fn report(
+    file: &std::path::Path,
+    out: &std::path::Path,
+    options: audit_logs::VerifyOptions,
+) -> Result<ExitCode> {
+    if out.exists() {
+        anyhow::bail!(
+            "{} exists: the report never overwrites a file",
+            out.display()
+        );
+    }
+    let started = std::time::Instant::now();
+    let report = supervisor::audit_report::build(file, &options)?;
+    supervisor::audit_report::write_new(out, &report.html)?;
+    let elapsed_s = started.elapsed().as_secs_f64();
+    super::print_json(&serde_json::json!({
+        "report": out.display().to_string(),
+        "bytes": report.html.len(),
+        "status": report.verify.status,
+        "message": report.verify.message,
+        "public_key_fingerprint": report.verify.public_key_fingerprint,
+        "key_pinned": report.verify.key_pinned,
+        "elapsed_s": elapsed_s,
+    }))?;
+    eprintln!(
+        "wrote {} ({} KB) in {elapsed_s:.2} s: {}",
+        out.display(),
+        report.html.len().div_ceil(1024),
+        report.verify.message
+    );
+    Ok(ExitCode::from(report.verify.status.exit_code() as u8))
 }
 
 /// Exports sessions as a LeRobot dataset (`usvla audit export --lerobot`): every log must
