@@ -39,7 +39,7 @@ enum Command {
     /// Image sources: commission the OpenIGTLink streams.
     #[command(subcommand)]
     Sensors(commands::sensors::SensorsCommand),
-    /// Audit logs: verify, replay, recover, summary, export, keygen.
+    /// Audit logs: verify, replay, recover, summary, report, export, fingerprint, keygen.
     #[command(subcommand)]
     Audit(commands::audit::AuditCommand),
 }
