@@ -464,3 +464,98 @@ fn strip(mut tick: TickRecord) -> TickRecord {
     tick.decision = serde_json::Value::Null;
     tick
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(t_ns: u64) -> Frame {
+        Frame {
+            t_ns,
+            media_type: "image/png",
+            bytes: t_ns.to_le_bytes().to_vec(),
+            width: 1,
+            height: 1,
+        }
+    }
+
+    #[test]
+    fn each_moment_gets_the_frame_nearest_to_it_and_the_end_the_last() {
+        let mut picker = FramePicker::default();
+        picker.frame(frame(0));
+        picker.frame(frame(10));
+        // Logged after the frame that follows it: still the nearer of the two around it.
+        picker.frame(frame(20));
+        picker.moment(Moment::Contact, 12);
+        picker.moment(Moment::Contact, 13); // the first one counts
+        picker.frame(frame(30));
+        picker.moment(Moment::Target, 29);
+        picker.frame(frame(40));
+        let chosen: Vec<(Moment, u64, u64)> = picker
+            .finish(55)
+            .into_iter()
+            .map(|(m, at, f)| (m, at, f.t_ns))
+            .collect();
+        assert_eq!(
+            chosen,
+            [
+                (Moment::Contact, 12, 20),
+                (Moment::Target, 29, 30),
+                (Moment::End, 55, 40)
+            ]
+        );
+        // A moment after the last frame gets the last frame.
+        let mut picker = FramePicker::default();
+        picker.frame(frame(5));
+        picker.moment(Moment::Target, 9);
+        let chosen = picker.finish(9);
+        assert_eq!(chosen[0].2.t_ns, 5);
+        assert!(
+            FramePicker::default().finish(1).is_empty(),
+            "no frame, no figure"
+        );
+    }
+
+    #[test]
+    fn the_speed_is_the_distance_over_each_tick_period() {
+        let mut meter = SpeedMeter::default();
+        let period = (crate::TICK_S * 1e9) as u64;
+        // 10 mm/s along x, sampled at 500 Hz for a second.
+        for k in 0..=500u64 {
+            let t = k * 2_000_000;
+            meter.sample(t, [0.01 * t as f64 * 1e-9, 0.0, 0.0]);
+        }
+        assert!(meter.points.len() >= 14, "{}", meter.points.len());
+        for &(t, v) in &meter.points {
+            assert!((v - 10.0).abs() < 1e-6, "{v} mm/s at {t}");
+        }
+        assert!(meter.points[1].0 - meter.points[0].0 >= period);
+        // A non-finite pose starts a new window rather than a jump.
+        meter.sample(1_100_000_000, [f64::NAN, 0.0, 0.0]);
+        meter.sample(1_200_000_000, [5.0, 0.0, 0.0]);
+        assert!(meter.points.iter().all(|p| p.1 < 11.0));
+    }
+
+    #[test]
+    fn raw_frames_with_inconsistent_sizes_are_left_out() {
+        let image = |step: u32, len: usize| Entry::Image {
+            topic: topics::ULTRASOUND.into(),
+            image: audit_logs::records::RawImage {
+                timestamp: audit_logs::records::Time::from_ns(1),
+                frame_id: "ultrasound".into(),
+                width: 4,
+                height: 3,
+                encoding: "mono8".into(),
+                step,
+                data: vec![7; len],
+            },
+        };
+        assert!(encode_frame(&image(4, 12)).is_some());
+        assert!(encode_frame(&image(6, 16)).is_some(), "padded rows");
+        assert!(encode_frame(&image(4, 11)).is_none(), "too short");
+        assert!(
+            encode_frame(&image(3, 12)).is_none(),
+            "step shorter than a row"
+        );
+    }
+}

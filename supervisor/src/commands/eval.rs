@@ -110,7 +110,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
         robot_s / wall_s.max(1e-9)
     );
     println!(
-        "results {}, table {}, plot {} (task colours: 1 blue, 2 orange, 3 green, 4 red, 5 purple)",
+        "results {}, table {}, plot {}",
         args.out.display(),
         md.display(),
         png.display()
