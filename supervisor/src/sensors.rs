@@ -156,6 +156,10 @@ impl Sensors for SimSensors {
     }
 }
 
+/// The operator name under which the session logs the ground truth's success (the operator
+/// action `finish`), so that a report can find it.
+pub const SCORER_OPERATOR: &str = "sim-scorer";
+
 /// What the simulation knows and the supervisor must not: the target plane and the true
 /// contact. Scores a session with the success test of DESIGN.md section 7.
 pub struct GroundTruth {

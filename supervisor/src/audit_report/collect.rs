@@ -7,7 +7,6 @@ use std::ops::ControlFlow;
 use std::path::Path;
 
 use audit_logs::decode::{StoredRecord, read_records};
-use audit_logs::reader::ReadEnd;
 use audit_logs::records::{
     FaultRecord, LogLine, OperatorAction, SessionEnd, SessionStart, StateTransition, TickOutcome,
     TickRecord, log_level, topics,
@@ -17,8 +16,6 @@ use audit_logs::{AuditError, Entry};
 use crate::config::SessionConfig;
 use crate::plot;
 
-/// The operator name under which the simulation's ground-truth scorer logs success.
-pub const SCORER: &str = "sim-scorer";
 /// Lists longer than this show their first entries only, with a count of the rest.
 pub const LIST_CAP: usize = 200;
 
@@ -101,8 +98,6 @@ pub struct SessionData {
     pub start_ns: u64,
     /// The session start (record 0).
     pub start: Option<SessionStart>,
-    /// The signed session end.
-    pub end: Option<SessionEnd>,
     /// From `session.toml`, or why not.
     pub config: Result<ConfigFacts, String>,
     /// From `limits.toml`, or why not.
@@ -128,8 +123,6 @@ pub struct SessionData {
     pub success_s: Option<f64>,
     /// The ultrasound frames at the key moments, in moment order.
     pub frames: Vec<KeyFrame>,
-    /// How reading ended.
-    pub read_end: ReadEnd,
 }
 
 impl SessionData {
@@ -318,7 +311,7 @@ pub fn collect(path: &Path, record_limit: usize) -> Result<SessionData, AuditErr
     // The session's own threshold once its limits are read (attachments come first).
     let contact_threshold_n =
         std::cell::Cell::new(safety_qp::Limits::default().force.contact_threshold_n);
-    let read_end = read_records(
+    read_records(
         path,
         record_limit,
         |visit| {
@@ -344,7 +337,10 @@ pub fn collect(path: &Path, record_limit: usize) -> Result<SessionData, AuditErr
                         transitions.push(s);
                     }
                     Entry::Operator(a) => {
-                        if a.operator == SCORER && a.action == "finish" && success_ns.is_none() {
+                        if a.operator == crate::sensors::SCORER_OPERATOR
+                            && a.action == "finish"
+                            && success_ns.is_none()
+                        {
                             success_ns = Some(a.robot_time_ns);
                             picker.moment(Moment::Target, a.robot_time_ns);
                         }
@@ -436,7 +432,6 @@ pub fn collect(path: &Path, record_limit: usize) -> Result<SessionData, AuditErr
     Ok(SessionData {
         start_ns,
         start,
-        end,
         config,
         limits,
         ticks,
@@ -453,7 +448,6 @@ pub fn collect(path: &Path, record_limit: usize) -> Result<SessionData, AuditErr
         scan_ticks,
         success_s: success_ns.map(seconds),
         frames,
-        read_end,
     })
 }
 

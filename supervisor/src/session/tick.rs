@@ -582,7 +582,7 @@ impl Run {
             );
             let action = OperatorAction {
                 robot_time_ns: self.now_ns(),
-                operator: "sim-scorer".into(),
+                operator: crate::sensors::SCORER_OPERATOR.into(),
                 action: "finish".into(),
                 detail: format!("{detail}; utc {}", utc_now()),
             };
