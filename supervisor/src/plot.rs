@@ -3,9 +3,9 @@
 //! SVG text for the session report (`usvla audit report`) and pixels for `usvla eval`'s PNG
 //! (with the bitmap font of [`font`]).
 //!
-//! Both renderers draw from one [`Layout`], so a figure looks the same in either. A renderer
-//! must never leave out the title, an axis label, the ticks or a legend entry, and never draw
-//! outside the plot area what belongs inside it.
+//! Both renderers draw from one layout (`Layout`), so a figure looks the same in either. A
+//! renderer must never leave out the title, an axis label, the ticks or a legend entry, and
+//! never draw outside the plot area what belongs inside it.
 
 pub mod font;
 mod raster;
