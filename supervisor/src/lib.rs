@@ -18,13 +18,15 @@
 //! (building a session from its config), [`evaluation`] (the paper's protocol over many
 //! sessions), [`dataset`] (sessions as LeRobot dataset episodes), [`recording`] (`usvla
 //! record`: expert demonstrations in the virtual patient), [`perturbation`] (seeded bumps of
-//! the executed targets for recovery demonstrations), [`risk`] (the hazard analysis traced to code
-//! and tests, and the SOUP list).
+//! the executed targets for recovery demonstrations), [`plot`] (figures as SVG and PNG),
+//! [`audit_report`] (`usvla audit report`: a session's HTML page for the trial record), [`risk`]
+//! (the hazard analysis traced to code and tests, and the SOUP list).
 //!
 //! This crate must never send the arm anything but a `safety_qp::VerifiedCommand` (the driver's
 //! motion API takes nothing else), never keep moving when the audit log refuses a record, and
 //! never let a policy, a sensor or an operator block the tick loop.
 
+pub mod audit_report;
 pub mod chunks;
 pub mod config;
 pub mod dataset;
@@ -35,6 +37,7 @@ pub mod motion;
 pub mod offload;
 pub mod operator;
 pub mod perturbation;
+pub mod plot;
 pub mod recording;
 pub mod registration;
 pub mod risk;

@@ -103,14 +103,14 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
     let md = args.out.with_extension("md");
     std::fs::write(&md, &table).with_context(|| format!("cannot write {}", md.display()))?;
     let png = args.out.with_extension("png");
-    evaluation::plot_png(&results, &png).map_err(|e| anyhow::anyhow!(e))?;
+    evaluation::plot_png(&results, &png)?;
     println!("{table}");
     println!(
         "{total} trials in {wall_s:.1} s wall for {robot_s:.1} s robot time ({:.1}x real time over {parallel} jobs)",
         robot_s / wall_s.max(1e-9)
     );
     println!(
-        "results {}, table {}, plot {} (task colours: 1 blue, 2 orange, 3 green, 4 red, 5 purple)",
+        "results {}, table {}, plot {}",
         args.out.display(),
         md.display(),
         png.display()
