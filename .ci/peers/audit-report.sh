@@ -11,8 +11,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-target}"
 USVLA="$CARGO_TARGET_DIR/release/usvla"
-# (A binary from before `audit report`, in a target directory shared with other trees, too.)
-"$USVLA" audit report --help > /dev/null 2>&1 || cargo build --quiet --release -p supervisor
+[ -x "$USVLA" ] || { echo "audit-report peer: $USVLA missing; run cargo build --release --workspace" >&2; exit 1; }
 if [ ! -x /usr/bin/chromium ]; then
   SUDO=""; [ "$(id -u)" = 0 ] || SUDO=sudo
   $SUDO apt-get update -qq
