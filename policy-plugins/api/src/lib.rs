@@ -15,9 +15,11 @@ use thiserror::Error;
 
 pub mod manifest;
 pub mod rotation;
+pub mod tls;
 pub mod validate;
 
 pub use manifest::{ManifestError, ObservationKeys, PluginKind, PluginManifest};
+pub use tls::{CertificatePin, TlsManifest};
 pub use validate::OutputCheck;
 
 /// How the rotational part of a pose action is encoded.

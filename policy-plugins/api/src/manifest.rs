@@ -5,7 +5,7 @@
 //! ```toml
 //! name = "us-vla"
 //! kind = "process"                  # "builtin", "openpi" or "process"
-//! endpoint = "ws://127.0.0.1:8000"  # openpi and process
+//! endpoint = "ws://127.0.0.1:8000"  # openpi and process; openpis:// or wss:// for TLS
 //! command = ["python", "serve_policy.py", "--port", "8000"]   # process only
 //! chunk_length = 50
 //! deadline_ms = 1000
@@ -17,6 +17,10 @@
 //!
 //! [observation_keys]                # optional; US-VLA names by default
 //! state = "state"
+//!
+//! [tls]                             # optional, TLS endpoints only
+//! ca_file = "site-ca.pem"           # only this CA is trusted
+//! pinned_sha256 = "SHA256:<64 hex digits of the server certificate's SHA-256>"
 //! ```
 
 use std::fmt;
@@ -24,6 +28,7 @@ use std::fmt;
 use serde::{Deserialize, Serialize};
 
 use crate::ActionConvention;
+use crate::tls::TlsManifest;
 
 /// Longest chunk a manifest may declare.
 pub const MAX_CHUNK_LENGTH: usize = 1000;
@@ -101,7 +106,8 @@ pub struct PluginManifest {
     pub name: String,
     /// Where the plugin runs.
     pub kind: PluginKind,
-    /// `ws://` or `wss://` URL of the server (kinds `openpi` and `process`).
+    /// URL of the server (kinds `openpi` and `process`): `openpi://` or `ws://` (plain),
+    /// `openpis://` or `wss://` (TLS).
     #[serde(default)]
     pub endpoint: Option<String>,
     /// Program and arguments to spawn (kind `process`).
@@ -128,6 +134,9 @@ pub struct PluginManifest {
     /// SHA-256 of the weights, 64 lowercase hex digits, where the policy has weights.
     #[serde(default)]
     pub weights_sha256: Option<String>,
+    /// How the server's TLS certificate is checked (TLS endpoints only).
+    #[serde(default)]
+    pub tls: Option<TlsManifest>,
 }
 
 fn default_startup_timeout_s() -> f64 {
@@ -170,12 +179,22 @@ impl PluginManifest {
         Ok(manifest)
     }
 
-    /// Reads, parses and validates a manifest file.
+    /// Reads, parses and validates a manifest file; a relative `tls.ca_file` is taken from the
+    /// manifest's directory.
     pub fn from_file(path: &std::path::Path) -> Result<Self, ManifestError> {
         let text = std::fs::read_to_string(path).map_err(|e| {
             ManifestError::new("manifest", format!("cannot read {}: {e}", path.display()))
         })?;
-        Self::from_toml(&text)
+        let mut manifest = Self::from_toml(&text)?;
+        if let Some(ca) = manifest.tls.as_mut().and_then(|t| t.ca_file.as_mut())
+            && ca.is_relative()
+        {
+            *ca = path
+                .parent()
+                .unwrap_or(std::path::Path::new("."))
+                .join(&*ca);
+        }
+        Ok(manifest)
     }
 
     /// Checks the fields against each other and against sane ranges.
@@ -191,11 +210,13 @@ impl PluginManifest {
                         "kind \"builtin\" needs a builtin spec",
                     ));
                 }
-                if self.endpoint.is_some() || self.command.is_some() {
+                if self.endpoint.is_some() || self.command.is_some() || self.tls.is_some() {
                     let field = if self.endpoint.is_some() {
                         "endpoint"
-                    } else {
+                    } else if self.command.is_some() {
                         "command"
+                    } else {
+                        "tls"
                     };
                     return Err(ManifestError::new(
                         field,
@@ -212,7 +233,23 @@ impl PluginManifest {
                 let endpoint = self.endpoint.as_deref().ok_or_else(|| {
                     ManifestError::new("endpoint", format!("kind \"{kind}\" needs an endpoint"))
                 })?;
-                check_endpoint(endpoint)?;
+                let secure = check_endpoint(endpoint)?;
+                if let Some(tls) = &self.tls {
+                    if !secure {
+                        return Err(ManifestError::new(
+                            "tls",
+                            format!(
+                                "{endpoint:?} is plain: a [tls] section needs an openpis:// or wss:// endpoint"
+                            ),
+                        ));
+                    }
+                    if tls.ca_file.is_none() && tls.pinned_sha256.is_none() {
+                        return Err(ManifestError::new(
+                            "tls",
+                            "give `ca_file`, `pinned_sha256` or both",
+                        ));
+                    }
+                }
                 if self.builtin.is_some() {
                     return Err(ManifestError::new(
                         "builtin",
@@ -311,14 +348,25 @@ impl PluginManifest {
     }
 }
 
-fn check_endpoint(endpoint: &str) -> Result<(), ManifestError> {
-    let rest = endpoint
-        .strip_prefix("ws://")
-        .or_else(|| endpoint.strip_prefix("wss://"))
+/// URL schemes of an openpi endpoint and whether each is TLS; `openpi+wss://` is the spelling
+/// DESIGN.md uses for `openpis://`.
+pub const ENDPOINT_SCHEMES: [(&str, bool); 5] = [
+    ("openpi://", false),
+    ("ws://", false),
+    ("openpis://", true),
+    ("openpi+wss://", true),
+    ("wss://", true),
+];
+
+/// Checks an endpoint's form (the openpi client parses it in full); true for a TLS scheme.
+fn check_endpoint(endpoint: &str) -> Result<bool, ManifestError> {
+    let (rest, secure) = ENDPOINT_SCHEMES
+        .iter()
+        .find_map(|(scheme, secure)| endpoint.strip_prefix(scheme).map(|rest| (rest, *secure)))
         .ok_or_else(|| {
             ManifestError::new(
                 "endpoint",
-                format!("{endpoint:?} must start with ws:// or wss://"),
+                format!("{endpoint:?} must start with openpi://, openpis://, ws:// or wss://"),
             )
         })?;
     let authority = rest.split('/').next().unwrap_or("");
@@ -341,7 +389,7 @@ fn check_endpoint(endpoint: &str) -> Result<(), ManifestError> {
             format!("{endpoint:?} has an invalid port"),
         ));
     }
-    Ok(())
+    Ok(secure)
 }
 
 /// Turns a TOML error into a one-line error naming the field it concerns.
@@ -515,6 +563,20 @@ prompt = "instruction"
                 "action.extra",
             ),
             (GOOD.replace("name = \"us-vla\"", "name = \"\""), "name"),
+            (format!("{GOOD}\n[tls]\nca_file = \"ca.pem\"\n"), "tls"),
+            (
+                format!("{GOOD}\n[tls]\n").replace("ws://", "openpis://"),
+                "tls",
+            ),
+            (
+                format!("{GOOD}\n[tls]\npinned_sha256 = \"SHA256:12\"\n")
+                    .replace("ws://", "wss://"),
+                "tls.pinned_sha256",
+            ),
+            (
+                format!("{GOOD}\n[tls]\ncafile = \"ca.pem\"\n").replace("ws://", "wss://"),
+                "tls.cafile",
+            ),
         ];
         for (text, field) in cases {
             let e = err(&text);
@@ -542,6 +604,26 @@ action = { space = "absolute_tcp_pose", rotation = "quaternion" }
         );
         let with_endpoint = format!("endpoint = \"ws://a:1\"\n{text}");
         assert_eq!(err(&with_endpoint).field, "endpoint");
+    }
+
+    #[test]
+    fn tls_endpoints_take_a_ca_file_beside_the_manifest_and_a_pin() {
+        let pin = format!("SHA256:{}", "0f".repeat(32));
+        let text = format!("{GOOD}\n[tls]\nca_file = \"site-ca.pem\"\npinned_sha256 = \"{pin}\"\n")
+            .replace("ws://127.0.0.1:8000", "openpis://gpu-box:8443");
+        let dir = std::env::temp_dir().join(format!("policy-api-tls-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("us-vla.toml");
+        std::fs::write(&path, &text).unwrap();
+        let m = PluginManifest::from_file(&path).unwrap();
+        let tls = m.tls.unwrap();
+        assert_eq!(tls.ca_file.unwrap(), dir.join("site-ca.pem"));
+        assert_eq!(tls.pinned_sha256.unwrap().to_string(), pin);
+        std::fs::remove_dir_all(&dir).unwrap();
+        for scheme in ["openpi://", "ws://", "wss://", "openpi+wss://"] {
+            let text = GOOD.replace("ws://", scheme);
+            assert!(PluginManifest::from_toml(&text).is_ok(), "{scheme}");
+        }
     }
 
     proptest! {

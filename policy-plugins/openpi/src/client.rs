@@ -9,8 +9,8 @@ use std::io;
 use std::time::{Duration, Instant};
 
 use policy_api::{
-    ActionChunk, ActionConvention, ActionSpace, Observation, ObservationKeys, PluginKind,
-    PluginManifest, Policy, PolicyError, PolicyInfo, RotationConvention,
+    ActionChunk, ActionConvention, ActionSpace, CertificatePin, Observation, ObservationKeys,
+    PluginKind, PluginManifest, Policy, PolicyError, PolicyInfo, RotationConvention,
 };
 use rmpv::Value;
 use thiserror::Error;
@@ -21,7 +21,8 @@ use tungstenite::{Message, WebSocket};
 
 use crate::codec::{self, CodecError, Limits};
 use crate::messages::{self, Reply, ServerMetadata, Timing};
-use crate::transport::{self, Endpoint, Stream, TlsOptions};
+use crate::tls::TlsOptions;
+use crate::transport::{self, Endpoint, OpenError, Stream};
 
 /// Retry policy for (re)connecting.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -66,7 +67,7 @@ pub struct ClientConfig {
     pub backoff: Backoff,
     /// Size limits on replies.
     pub limits: Limits,
-    /// TLS settings for `wss`.
+    /// How a TLS server's certificate is checked ([`ClientConfig::set_tls`]).
     pub tls: TlsOptions,
     /// Name reported when the server does not name its policy.
     pub name: String,
@@ -75,8 +76,9 @@ pub struct ClientConfig {
 }
 
 impl ClientConfig {
-    /// US-VLA defaults for a URL (`ws://`, `wss://`, `openpi://`, `openpi+wss://`): default
-    /// keys, 50 absolute roll-pitch-yaw poses per chunk, 1 s deadline, 5 s connect timeout.
+    /// US-VLA defaults for a URL (`openpi://`, `openpis://`, `ws://`, `wss://`): default
+    /// keys, 50 absolute roll-pitch-yaw poses per chunk, 1 s deadline, 5 s connect timeout,
+    /// a TLS server checked against the Mozilla roots.
     pub fn new(url: &str) -> Result<Self, ClientError> {
         Ok(Self {
             endpoint: Endpoint::parse(url).map_err(ClientError::Endpoint)?,
@@ -97,8 +99,21 @@ impl ClientConfig {
         })
     }
 
+    /// Sets how the server's certificate is checked; refused for a plain endpoint, which has
+    /// no certificate to check.
+    pub fn set_tls(&mut self, tls: TlsOptions) -> Result<(), ClientError> {
+        if tls.is_configured() && !self.endpoint.secure {
+            return Err(ClientError::Endpoint(format!(
+                "{} is plain: a CA or a pin needs an openpis:// or wss:// endpoint",
+                self.endpoint.url()
+            )));
+        }
+        self.tls = tls;
+        Ok(())
+    }
+
     /// The configuration a manifest of kind `openpi` or `process` describes; the API key is
-    /// read from the manifest's `api_key_env` variable.
+    /// read from the manifest's `api_key_env` variable, the CA file of `[tls]` is read here.
     pub fn from_manifest(manifest: &PluginManifest) -> Result<Self, ClientError> {
         if manifest.kind == PluginKind::Builtin {
             return Err(ClientError::Endpoint(
@@ -114,6 +129,11 @@ impl ClientConfig {
             config.api_key = Some(std::env::var(var).map_err(|_| {
                 ClientError::Endpoint(format!("API key variable {var} is not set"))
             })?);
+        }
+        if let Some(tls) = &manifest.tls {
+            let options = TlsOptions::load(tls.ca_file.as_deref(), tls.pinned_sha256)
+                .map_err(ClientError::Endpoint)?;
+            config.set_tls(options)?;
         }
         config.keys = manifest.observation_keys.clone();
         config.convention = manifest.action;
@@ -140,6 +160,15 @@ pub enum ClientError {
     /// No connection could be made.
     #[error("cannot connect: {0}")]
     Connect(String),
+    /// The TLS configuration or the server's certificate was refused.
+    #[error("TLS: {0}")]
+    Tls(String),
+    /// The server answered the upgrade with 401 to the API key sent.
+    #[error("the policy server refused the API key (HTTP 401)")]
+    KeyRefused,
+    /// The server answered the upgrade with 401 and no API key was configured.
+    #[error("the policy server requires an API key (HTTP 401) and none is configured")]
+    KeyRequired,
     /// The WebSocket upgrade failed or the server refused it.
     #[error("handshake failed: {0}")]
     Handshake(String),
@@ -270,6 +299,11 @@ impl OpenpiClient {
         self.socket.is_some()
     }
 
+    /// The pin of the certificate the TLS server presented on the open connection.
+    pub fn server_certificate(&self) -> Option<CertificatePin> {
+        self.socket.as_ref()?.get_ref().peer_certificate_pin()
+    }
+
     /// `GET /healthz` on the server.
     pub fn health(&self) -> Result<(), ClientError> {
         transport::health_check(
@@ -283,8 +317,12 @@ impl OpenpiClient {
     fn open_once(&self, timeout: Duration) -> Result<(WebSocket<Stream>, Value), ClientError> {
         let deadline = Instant::now() + timeout;
         let left = || deadline.saturating_duration_since(Instant::now());
-        let stream = transport::open(&self.config.endpoint, &self.config.tls, timeout)
-            .map_err(ClientError::Connect)?;
+        let stream = transport::open(&self.config.endpoint, &self.config.tls, timeout).map_err(
+            |e| match e {
+                OpenError::Connect(reason) => ClientError::Connect(reason),
+                OpenError::Tls(reason) => ClientError::Tls(reason),
+            },
+        )?;
         let _ = stream.set_read_timeout(Some(left()));
         let _ = stream.set_write_timeout(Some(left()));
         let mut request = self
@@ -304,6 +342,15 @@ impl OpenpiClient {
                 .map_err(|e| match e {
                     tungstenite::HandshakeError::Interrupted(_) => {
                         ClientError::Handshake("timed out".into())
+                    }
+                    tungstenite::HandshakeError::Failure(tungstenite::Error::Http(response))
+                        if response.status() == tungstenite::http::StatusCode::UNAUTHORIZED =>
+                    {
+                        if self.config.api_key.is_some() {
+                            ClientError::KeyRefused
+                        } else {
+                            ClientError::KeyRequired
+                        }
                     }
                     tungstenite::HandshakeError::Failure(tungstenite::Error::Http(response)) => {
                         ClientError::Handshake(format!("server answered {}", response.status()))
@@ -370,6 +417,9 @@ impl OpenpiClient {
                 // A server that refuses us or is broken will not change its mind.
                 Err(
                     e @ (ClientError::Handshake(_)
+                    | ClientError::KeyRefused
+                    | ClientError::KeyRequired
+                    | ClientError::Tls(_)
                     | ClientError::Metadata(_)
                     | ClientError::Endpoint(_)),
                 ) => return Err(e),

@@ -3,7 +3,8 @@
 //! - [`codec`]: msgpack-numpy, byte-compatible with `openpi_client.msgpack_numpy`;
 //! - [`messages`]: observation requests, action replies and metadata on [`policy_api`] types;
 //! - [`client`]: [`OpenpiClient`], a [`policy_api::Policy`] that talks to any openpi server
-//!   (deadline, reconnect with backoff, API key, `wss` with rustls/ring, `/healthz`);
+//!   (deadline, reconnect with backoff, API key, `openpis://` / `wss://`, `/healthz`);
+//! - [`tls`]: the server certificate checks (site CA, pin, Mozilla roots) and TLS configs;
 //! - [`server`]: [`PolicyServer`], serving any `Policy` to any openpi client;
 //! - [`process`]: [`ProcessPlugin`], a server the supervisor spawns, watches and stops.
 //!
@@ -16,10 +17,12 @@ pub mod codec;
 pub mod messages;
 pub mod process;
 pub mod server;
+pub mod tls;
 pub mod transport;
 
 pub use client::{Backoff, ClientConfig, ClientError, OpenpiClient};
 pub use codec::{CodecError, Dtype, Limits, NdArray};
 pub use process::{OutputLine, ProcessError, ProcessPlugin};
 pub use server::{PolicyServer, ServeConfig, ServerHandle};
-pub use transport::{Endpoint, TlsOptions};
+pub use tls::TlsOptions;
+pub use transport::{Endpoint, OpenError};

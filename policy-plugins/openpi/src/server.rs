@@ -6,6 +6,10 @@
 //! `prev_total_ms`). On any error the server sends a traceback-style text frame and closes with
 //! code 1011. Each connection starts a new episode (`Policy::reset`); connections share one
 //! policy, served one request at a time.
+//!
+//! With an API key, an upgrade request without `Authorization: Api-Key <key>` (compared in
+//! constant time) is answered `401 Unauthorized` and closed: the policy is never reset and no
+//! observation is read from that connection.
 
 use std::io::{self, Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
@@ -16,6 +20,8 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use policy_api::{ObservationKeys, Policy, PolicyError};
+use sha2::{Digest, Sha256};
+use subtle::ConstantTimeEq;
 use tungstenite::handshake::machine::TryParse;
 use tungstenite::handshake::server::{Request, create_response, write_response};
 use tungstenite::protocol::frame::coding::CloseCode;
@@ -43,7 +49,7 @@ pub struct ServeConfig {
     pub limits: Limits,
     /// Time a client has to complete the HTTP upgrade.
     pub handshake_timeout: Duration,
-    /// Serve `wss` with this TLS configuration (see [`crate::transport::tls_server_config`]).
+    /// Serve `wss` with this TLS configuration (see [`crate::tls::server_config`]).
     pub tls: Option<Arc<rustls::ServerConfig>>,
     /// Connections served at once; further ones get `503 Service Unavailable`.
     pub max_connections: usize,
@@ -68,6 +74,8 @@ impl Default for ServeConfig {
 struct Shared {
     policy: Mutex<Box<dyn Policy>>,
     config: ServeConfig,
+    /// SHA-256 of the `Authorization` value required, `Api-Key <key>`.
+    authorization: Option<[u8; 32]>,
     metadata: Vec<u8>,
     stop: AtomicBool,
     requests: AtomicU64,
@@ -89,9 +97,14 @@ impl PolicyServer {
     ) -> io::Result<Self> {
         let listener = TcpListener::bind(addr)?;
         let metadata = codec::pack(&messages::metadata_value(&policy.info(), &config.keys));
+        let authorization = config
+            .api_key
+            .as_ref()
+            .map(|key| Sha256::digest(format!("Api-Key {key}")).into());
         let shared = Arc::new(Shared {
             policy: Mutex::new(policy),
             config,
+            authorization,
             metadata,
             stop: AtomicBool::new(false),
             requests: AtomicU64::new(0),
@@ -307,13 +320,19 @@ fn handle(tcp: TcpStream, shared: &Shared) -> io::Result<()> {
     if request.uri().path() == "/healthz" {
         return plain_response(&mut stream, "200 OK", "OK\n");
     }
-    if let Some(key) = &shared.config.api_key {
-        let expected = format!("Api-Key {key}");
+    if let Some(expected) = &shared.authorization {
         let given = request
             .headers()
             .get("Authorization")
-            .and_then(|v| v.to_str().ok());
-        if given != Some(expected.as_str()) {
+            .map(|v| Sha256::digest(v.as_bytes()));
+        // Equal-length digests compared in constant time: the answer's timing tells nothing
+        // about how much of a guessed key was right.
+        let accepted = given.is_some_and(|given| bool::from(given.as_slice().ct_eq(expected)));
+        if !accepted {
+            tracing::warn!(
+                peer = %stream.tcp().peer_addr().map(|a| a.to_string()).unwrap_or_default(),
+                "refused a connection without the API key"
+            );
             return plain_response(
                 &mut stream,
                 "401 Unauthorized",

@@ -1,19 +1,22 @@
 //! Endpoints, plain and TLS streams, and the `/healthz` check.
 
 use std::io::{self, Read, Write};
-use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
-use std::sync::Arc;
+use std::net::{IpAddr, SocketAddr, TcpStream, ToSocketAddrs};
 use std::time::{Duration, Instant};
 
-use rustls::pki_types::pem::PemObject;
-use rustls::pki_types::{CertificateDer, PrivateKeyDer, ServerName};
+use policy_api::CertificatePin;
+use policy_api::manifest::ENDPOINT_SCHEMES;
+use rustls::pki_types::ServerName;
+use thiserror::Error;
+
+use crate::tls::{self, TlsOptions};
 
 /// Where an openpi server listens: `ws://host:port/path` or `wss://host:port/path`.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Endpoint {
     /// `wss` (TLS) rather than `ws`.
     pub secure: bool,
-    /// Host name or address (IPv6 without brackets).
+    /// Host name (lower case) or address (IPv6 without brackets).
     pub host: String,
     /// TCP port.
     pub port: u16,
@@ -22,22 +25,27 @@ pub struct Endpoint {
 }
 
 impl Endpoint {
-    /// Parses `ws://`, `wss://`, `openpi://` (plain, default port 8000) and `openpi+wss://`
-    /// URLs. Ports default to 80 for `ws`, 443 for `wss` and 8000 for `openpi`.
+    /// True when `spec` starts with one of the endpoint schemes (a remote policy).
+    pub fn is_url(spec: &str) -> bool {
+        ENDPOINT_SCHEMES
+            .iter()
+            .any(|(scheme, _)| spec.starts_with(scheme))
+    }
+
+    /// Parses `openpi://` (plain) and `openpis://` (TLS) URLs, default port 8000, and `ws://`
+    /// (port 80) and `wss://` (port 443); `openpi+wss://` is read as `openpis://`.
     pub fn parse(url: &str) -> Result<Self, String> {
-        let (secure, default_port, rest) = if let Some(r) = url.strip_prefix("wss://") {
-            (true, 443, r)
-        } else if let Some(r) = url.strip_prefix("ws://") {
-            (false, 80, r)
-        } else if let Some(r) = url.strip_prefix("openpi+wss://") {
-            (true, 8000, r)
-        } else if let Some(r) = url.strip_prefix("openpi://") {
-            (false, 8000, r)
-        } else {
-            return Err(format!(
-                "{url:?}: expected ws://, wss://, openpi:// or openpi+wss://"
-            ));
+        let (scheme, secure) = ENDPOINT_SCHEMES
+            .iter()
+            .find(|(scheme, _)| url.starts_with(scheme))
+            .ok_or_else(|| format!("{url:?}: expected openpi://, openpis://, ws:// or wss://"))?;
+        let rest = &url[scheme.len()..];
+        let default_port = match *scheme {
+            "ws://" => 80,
+            "wss://" => 443,
+            _ => 8000,
         };
+        let secure = *secure;
         let (authority, path) = match rest.find('/') {
             Some(i) => (&rest[..i], rest[i..].to_string()),
             None => (rest, "/".to_string()),
@@ -77,10 +85,16 @@ impl Endpoint {
         }
         Ok(Self {
             secure,
-            host,
+            host: host.to_ascii_lowercase(),
             port,
             path,
         })
+    }
+
+    /// True when the host is this machine (`localhost` or a loopback address), so nothing sent
+    /// there crosses a network.
+    pub fn is_loopback(&self) -> bool {
+        is_loopback_host(&self.host)
     }
 
     /// `host:port` with IPv6 hosts bracketed.
@@ -103,11 +117,23 @@ impl Endpoint {
     }
 }
 
-/// TLS settings for `wss` endpoints.
-#[derive(Clone, Debug, Default)]
-pub struct TlsOptions {
-    /// PEM certificates trusted in addition to the Mozilla roots (e.g. a site CA).
-    pub extra_roots_pem: Option<Vec<u8>>,
+/// `localhost`, or an address in 127.0.0.0/8 or `::1` (names are not resolved).
+pub fn is_loopback_host(host: &str) -> bool {
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    host.eq_ignore_ascii_case("localhost")
+        || host.parse::<IpAddr>().is_ok_and(|ip| ip.is_loopback())
+}
+
+/// Why a connection could not be opened.
+#[derive(Debug, Error)]
+pub enum OpenError {
+    /// No TCP connection, or it broke during the TLS handshake (worth another attempt).
+    #[error("{0}")]
+    Connect(String),
+    /// The TLS configuration or the server's certificate was refused (another attempt cannot
+    /// help, and the client never falls back to plain).
+    #[error("TLS: {0}")]
+    Tls(String),
 }
 
 /// A plain or TLS (rustls, ring provider) TCP stream.
@@ -137,6 +163,18 @@ impl Stream {
         self.tcp()
             .set_write_timeout(timeout.map(|t| t.max(Duration::from_millis(1))))
     }
+
+    /// The pin of the certificate a TLS server presented (`None` for plain streams).
+    pub fn peer_certificate_pin(&self) -> Option<CertificatePin> {
+        match self {
+            Stream::Plain(_) => None,
+            Stream::Tls(s) => s
+                .conn
+                .peer_certificates()
+                .and_then(|chain| chain.first())
+                .map(|cert| tls::certificate_pin(cert)),
+        }
+    }
 }
 
 impl Read for Stream {
@@ -164,66 +202,13 @@ impl Write for Stream {
     }
 }
 
-/// The rustls client configuration: ring provider, Mozilla roots plus any extra roots.
-pub fn tls_client_config(options: &TlsOptions) -> Result<Arc<rustls::ClientConfig>, String> {
-    let mut roots = rustls::RootCertStore {
-        roots: webpki_roots::TLS_SERVER_ROOTS.to_vec(),
-    };
-    if let Some(pem) = &options.extra_roots_pem {
-        let mut added = 0;
-        for cert in CertificateDer::pem_slice_iter(pem) {
-            let cert = cert.map_err(|e| format!("extra TLS roots: {e}"))?;
-            roots
-                .add(cert)
-                .map_err(|e| format!("extra TLS roots: {e}"))?;
-            added += 1;
-        }
-        if added == 0 {
-            return Err("extra TLS roots: no certificate in the PEM data".into());
-        }
-    }
-    let config = rustls::ClientConfig::builder_with_provider(provider())
-        .with_safe_default_protocol_versions()
-        .map_err(|e| format!("TLS configuration: {e}"))?
-        .with_root_certificates(roots)
-        .with_no_client_auth();
-    Ok(Arc::new(config))
-}
-
-/// The ring crypto provider (lean builds: no aws-lc-rs C build). rustls 0.23.48 deprecates it
-/// only because ring lacks post-quantum key exchange.
-fn provider() -> Arc<rustls::crypto::CryptoProvider> {
-    #[allow(deprecated)]
-    Arc::new(rustls::crypto::ring::default_provider())
-}
-
-/// A rustls server configuration from a PEM certificate chain and a PEM private key.
-pub fn tls_server_config(
-    cert_chain_pem: &[u8],
-    key_pem: &[u8],
-) -> Result<Arc<rustls::ServerConfig>, String> {
-    let certs = CertificateDer::pem_slice_iter(cert_chain_pem)
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(|e| format!("TLS certificate: {e}"))?;
-    if certs.is_empty() {
-        return Err("TLS certificate: no certificate in the PEM data".into());
-    }
-    let key = PrivateKeyDer::from_pem_slice(key_pem).map_err(|e| format!("TLS key: {e}"))?;
-    let config = rustls::ServerConfig::builder_with_provider(provider())
-        .with_safe_default_protocol_versions()
-        .map_err(|e| format!("TLS configuration: {e}"))?
-        .with_no_client_auth()
-        .with_single_cert(certs, key)
-        .map_err(|e| format!("TLS certificate and key: {e}"))?;
-    Ok(Arc::new(config))
-}
-
-/// Opens a TCP (and for `wss` a TLS) connection within `timeout`.
-pub fn open(endpoint: &Endpoint, tls: &TlsOptions, timeout: Duration) -> Result<Stream, String> {
+/// Opens a TCP connection within `timeout` and, for `wss`, completes the TLS handshake (the
+/// server's certificate checked as `tls` says) before anything is sent.
+pub fn open(endpoint: &Endpoint, tls: &TlsOptions, timeout: Duration) -> Result<Stream, OpenError> {
     let deadline = Instant::now() + timeout;
     let addrs: Vec<SocketAddr> = (endpoint.host.as_str(), endpoint.port)
         .to_socket_addrs()
-        .map_err(|e| format!("cannot resolve {}: {e}", endpoint.authority()))?
+        .map_err(|e| OpenError::Connect(format!("cannot resolve {}: {e}", endpoint.authority())))?
         .collect();
     let mut last = format!("{} resolves to no address", endpoint.authority());
     for addr in addrs {
@@ -238,17 +223,54 @@ pub fn open(endpoint: &Endpoint, tls: &TlsOptions, timeout: Duration) -> Result<
                 if !endpoint.secure {
                     return Ok(Stream::Plain(tcp));
                 }
-                let config = tls_client_config(tls)?;
-                let name = ServerName::try_from(endpoint.host.clone())
-                    .map_err(|e| format!("TLS server name {:?}: {e}", endpoint.host))?;
-                let conn =
-                    rustls::ClientConnection::new(config, name).map_err(|e| format!("TLS: {e}"))?;
-                return Ok(Stream::Tls(Box::new(rustls::StreamOwned::new(conn, tcp))));
+                return handshake(endpoint, tls, tcp, deadline);
             }
             Err(e) => last = format!("cannot connect to {addr}: {e}"),
         }
     }
-    Err(last)
+    Err(OpenError::Connect(last))
+}
+
+/// The TLS handshake on a fresh TCP connection, within `deadline`.
+fn handshake(
+    endpoint: &Endpoint,
+    options: &TlsOptions,
+    mut tcp: TcpStream,
+    deadline: Instant,
+) -> Result<Stream, OpenError> {
+    let config = tls::client_config(options).map_err(OpenError::Tls)?;
+    let name = ServerName::try_from(endpoint.host.clone())
+        .map_err(|e| OpenError::Tls(format!("server name {:?}: {e}", endpoint.host)))?;
+    let mut conn =
+        rustls::ClientConnection::new(config, name).map_err(|e| OpenError::Tls(e.to_string()))?;
+    while conn.is_handshaking() {
+        let left = deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return Err(OpenError::Connect(format!(
+                "TLS handshake with {} timed out",
+                endpoint.authority()
+            )));
+        }
+        let left = Some(left.max(Duration::from_millis(1)));
+        let _ = tcp.set_read_timeout(left);
+        let _ = tcp.set_write_timeout(left);
+        if let Err(e) = conn.complete_io(&mut tcp) {
+            let refusal = e
+                .get_ref()
+                .and_then(|inner| inner.downcast_ref::<rustls::Error>());
+            return Err(match refusal {
+                Some(refusal) => OpenError::Tls(tls::describe_handshake_error(
+                    refusal,
+                    options,
+                    &endpoint.host,
+                )),
+                None => {
+                    OpenError::Connect(format!("TLS handshake with {}: {e}", endpoint.authority()))
+                }
+            });
+        }
+    }
+    Ok(Stream::Tls(Box::new(rustls::StreamOwned::new(conn, tcp))))
 }
 
 /// `GET /healthz` on the endpoint's host and port: `Ok` on status 200, else the reason.
@@ -258,7 +280,7 @@ pub fn health_check(
     timeout: Duration,
 ) -> Result<(), String> {
     let deadline = Instant::now() + timeout;
-    let mut stream = open(endpoint, tls, timeout)?;
+    let mut stream = open(endpoint, tls, timeout).map_err(|e| e.to_string())?;
     let left = || deadline.saturating_duration_since(Instant::now());
     stream
         .set_write_timeout(Some(left()))
@@ -332,6 +354,10 @@ mod tests {
             Endpoint::parse("openpi+wss://h:9").unwrap().url(),
             "wss://h:9/"
         );
+        let e = Endpoint::parse("openpis://GPU-Box").unwrap();
+        assert_eq!((e.secure, e.host.as_str(), e.port), (true, "gpu-box", 8000));
+        assert_eq!(e, Endpoint::parse("wss://gpu-box:8000/").unwrap());
+        assert!(Endpoint::is_url("openpis://x") && !Endpoint::is_url("manifest:x"));
         for bad in [
             "http://x",
             "ws://",
@@ -346,13 +372,32 @@ mod tests {
     }
 
     #[test]
-    fn extra_roots_must_hold_a_certificate() {
-        assert!(tls_client_config(&TlsOptions::default()).is_ok());
-        let e = tls_client_config(&TlsOptions {
-            extra_roots_pem: Some(b"not pem".to_vec()),
-        })
-        .unwrap_err();
-        assert!(e.contains("no certificate"), "{e}");
+    fn loopback_is_localhost_and_loopback_addresses_only() {
+        for host in [
+            "localhost",
+            "LOCALHOST",
+            "127.0.0.1",
+            "127.3.2.1",
+            "::1",
+            "[::1]",
+        ] {
+            assert!(is_loopback_host(host), "{host}");
+        }
+        for host in [
+            "gpu-box",
+            "0.0.0.0",
+            "::",
+            "10.0.0.1",
+            "localhost.example.org",
+        ] {
+            assert!(!is_loopback_host(host), "{host}");
+        }
+        assert!(
+            Endpoint::parse("openpi://[::1]:8000")
+                .unwrap()
+                .is_loopback()
+        );
+        assert!(!Endpoint::parse("openpis://gpu-box").unwrap().is_loopback());
     }
 
     proptest! {

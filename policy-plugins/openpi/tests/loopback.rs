@@ -1,93 +1,19 @@
-//! Client against server over loopback: protocol, errors, deadlines, reconnection, API keys.
+//! Client against server over loopback: protocol, errors, deadlines, reconnection, the
+//! connection cap (TLS and API keys: `tls.rs`).
+
+mod common;
 
 use std::net::TcpStream;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
+use common::{Knobs, TestPolicy, client, observation, serve};
 use openpi_wire::codec::{self, Limits};
-use openpi_wire::{
-    ClientConfig, ClientError, OpenpiClient, PolicyServer, ServeConfig, ServerHandle, transport,
-};
-use policy_api::{
-    ActionChunk, ActionConvention, ActionSpace, Image, Observation, Policy, PolicyError,
-    PolicyInfo, RotationConvention,
-};
+use openpi_wire::{ClientError, OpenpiClient, PolicyServer, ServeConfig, transport};
+use policy_api::{Image, Policy, PolicyError, RotationConvention};
 use tungstenite::Message;
 use tungstenite::protocol::frame::coding::CloseCode;
-
-fn convention() -> ActionConvention {
-    ActionConvention {
-        space: ActionSpace::AbsoluteTcpPose,
-        rotation: RotationConvention::RollPitchYaw,
-    }
-}
-
-/// Holds the state, after an adjustable delay, or fails when asked to.
-struct TestPolicy {
-    name: &'static str,
-    delay_ms: Arc<AtomicU64>,
-    fail: bool,
-}
-
-impl Policy for TestPolicy {
-    fn info(&self) -> PolicyInfo {
-        PolicyInfo {
-            name: self.name.into(),
-            version: "t".into(),
-            convention: convention(),
-            chunk_length: 50,
-            weights_sha256: None,
-        }
-    }
-    fn reset(&mut self) -> Result<(), PolicyError> {
-        Ok(())
-    }
-    fn infer(&mut self, o: &Observation) -> Result<ActionChunk, PolicyError> {
-        std::thread::sleep(Duration::from_millis(self.delay_ms.load(Ordering::SeqCst)));
-        if self.fail {
-            return Err(PolicyError::Failed("the test policy always fails".into()));
-        }
-        Ok(ActionChunk {
-            observation_tick: o.tick,
-            convention: convention(),
-            actions: vec![o.state.clone(); 50],
-        })
-    }
-}
-
-fn serve(name: &'static str, fail: bool, config: ServeConfig) -> (ServerHandle, Arc<AtomicU64>) {
-    let delay = Arc::new(AtomicU64::new(0));
-    let policy = TestPolicy {
-        name,
-        delay_ms: Arc::clone(&delay),
-        fail,
-    };
-    let server = PolicyServer::bind("127.0.0.1:0", Box::new(policy), config).unwrap();
-    (server.spawn().unwrap(), delay)
-}
-
-fn observation() -> Observation {
-    let rgb = |h: usize, w: usize| {
-        Image::new(h, w, 3, (0..h * w * 3).map(|i| (i % 251) as u8).collect()).unwrap()
-    };
-    Observation {
-        tick: 17,
-        robot_time_s: 1.1,
-        prompt: "Acquire the left kidney long-axis view".into(),
-        state: vec![0.45, -0.05, 0.25, 3.0, 0.1, -1.5],
-        side_camera: Some(rgb(224, 224)),
-        wrist_camera: Some(rgb(224, 224)),
-        ultrasound: Some(rgb(480, 640)),
-        wrench: [0.0; 6],
-    }
-}
-
-fn client(url: &str) -> ClientConfig {
-    let mut c = ClientConfig::new(url).unwrap();
-    c.connect_timeout = Duration::from_secs(2);
-    c
-}
 
 #[test]
 fn a_round_trip_returns_50_by_6_with_timings_and_metadata() {
@@ -111,31 +37,6 @@ fn a_round_trip_returns_50_by_6_with_timings_and_metadata() {
     assert!(c.last_timing().prev_total_ms.is_some());
     assert_eq!(server.requests(), 2);
     assert_eq!(c.info().name, "hold-test");
-}
-
-#[test]
-fn api_keys_are_required_when_configured() {
-    let config = ServeConfig {
-        api_key: Some("s3cret".into()),
-        ..ServeConfig::default()
-    };
-    let (server, _) = serve("keyed", false, config);
-    let err = OpenpiClient::connect(client(&server.url()))
-        .err()
-        .expect("no key must be refused");
-    assert!(
-        matches!(&err, ClientError::Handshake(m) if m.contains("401")),
-        "{err}"
-    );
-    let mut wrong = client(&server.url());
-    wrong.api_key = Some("guess".into());
-    assert!(OpenpiClient::connect(wrong).is_err());
-    let mut right = client(&server.url());
-    right.api_key = Some("s3cret".into());
-    OpenpiClient::connect(right)
-        .unwrap()
-        .infer(&observation())
-        .unwrap();
 }
 
 #[test]
@@ -272,11 +173,11 @@ fn health_and_plain_http() {
 
 #[test]
 fn a_late_reply_misses_the_deadline_and_the_next_request_reconnects() {
-    let (server, delay) = serve("slow", false, ServeConfig::default());
+    let (server, knobs) = serve("slow", false, ServeConfig::default());
     let mut config = client(&server.url());
     config.deadline = Duration::from_millis(150);
     let mut c = OpenpiClient::connect(config).unwrap();
-    delay.store(600, Ordering::SeqCst);
+    knobs.delay_ms.store(600, Ordering::SeqCst);
     let start = Instant::now();
     let err = c.infer(&observation()).unwrap_err();
     assert_eq!(err, PolicyError::Deadline { deadline_ms: 150 });
@@ -288,7 +189,7 @@ fn a_late_reply_misses_the_deadline_and_the_next_request_reconnects() {
     assert!(!c.is_connected());
     // Let the server finish the late request, then answer promptly again.
     std::thread::sleep(Duration::from_millis(600));
-    delay.store(0, Ordering::SeqCst);
+    knobs.delay_ms.store(0, Ordering::SeqCst);
     let chunk = c.infer(&observation()).unwrap();
     assert_eq!(chunk.actions.len(), 50);
     assert_eq!(c.reconnects(), 1);
@@ -308,7 +209,7 @@ fn a_restarted_server_is_reconnected_and_a_different_one_refused() {
     let bind = |name: &'static str| {
         let policy = TestPolicy {
             name,
-            delay_ms: Arc::new(AtomicU64::new(0)),
+            knobs: Arc::new(Knobs::default()),
             fail: false,
         };
         PolicyServer::bind(
@@ -362,36 +263,6 @@ fn a_server_declaring_another_convention_is_refused() {
         OpenpiClient::connect(config),
         Err(ClientError::Metadata(_))
     ));
-}
-
-#[test]
-fn wss_with_rustls_round_trips_and_checks_the_certificate() {
-    let certified = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).unwrap();
-    let cert_pem = certified.cert.pem();
-    let key_pem = certified.signing_key.serialize_pem();
-    let tls = transport::tls_server_config(cert_pem.as_bytes(), key_pem.as_bytes()).unwrap();
-    let config = ServeConfig {
-        tls: Some(tls),
-        ..ServeConfig::default()
-    };
-    let (server, _) = serve("tls", false, config);
-    let url = format!("wss://localhost:{}", server.addr().port());
-
-    // Without trusting the self-signed certificate the handshake fails cleanly.
-    let untrusted = OpenpiClient::connect(client(&url))
-        .err()
-        .expect("untrusted certificate accepted");
-    assert!(
-        untrusted.to_string().to_lowercase().contains("certificate"),
-        "{untrusted}"
-    );
-
-    let mut trusted = client(&url);
-    trusted.tls.extra_roots_pem = Some(cert_pem.into_bytes());
-    let mut c = OpenpiClient::connect(trusted).unwrap();
-    c.health().unwrap();
-    assert_eq!(c.infer(&observation()).unwrap().actions.len(), 50);
-    assert!(transport::tls_server_config(b"junk", key_pem.as_bytes()).is_err());
 }
 
 #[test]

@@ -189,7 +189,7 @@ fn serve(
             let read = |p: &std::path::Path| {
                 std::fs::read(p).with_context(|| format!("cannot read {}", p.display()))
             };
-            let config = openpi_wire::transport::tls_server_config(&read(&cert)?, &read(&key)?)
+            let config = openpi_wire::tls::server_config(&read(&cert)?, &read(&key)?)
                 .map_err(|e| anyhow!("{e}"))?;
             Some(config)
         }
