@@ -224,6 +224,9 @@ pub fn describe_handshake_error(error: &rustls::Error, options: &TlsOptions, hos
         CertificateError::UnknownIssuer => "the server's certificate is not issued by a public \
             root CA (unknown issuer): configure the site CA or pin the certificate"
             .into(),
+        CertificateError::BadSignature => "the server's certificate has a bad signature (a CA \
+            of the trusted CA's name but another key signed it?)"
+            .into(),
         CertificateError::NotValidForNameContext { presented, .. } => format!(
             "the server's certificate is not valid for the name {host} (name mismatch; it names {})",
             if presented.is_empty() {

@@ -4,10 +4,13 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow, bail};
 use clap::{Args, Subcommand, ValueEnum};
-use openpi_wire::{ClientConfig, Dtype, OpenpiClient, PolicyServer, ServeConfig};
-use policy_api::{ChunkBounds, Image, Observation, OutputCheck, Policy};
+use openpi_wire::{
+    ClientConfig, Dtype, Endpoint, OpenpiClient, PolicyServer, ServeConfig, TlsOptions,
+};
+use policy_api::{CertificatePin, ChunkBounds, Image, Observation, OutputCheck, Policy};
 use policy_builtin::BuiltinSpec;
 use serde_json::{Value as Json, json};
+use std::path::{Path, PathBuf};
 
 /// Policy plugins: serve and check openpi-compatible policy servers.
 #[derive(Args, Debug)]
@@ -19,37 +22,56 @@ pub struct PolicyArgs {
 #[derive(Subcommand, Debug)]
 enum PolicyCommand {
     /// Serve a policy over the openpi WebSocket protocol (any openpi client can use it).
+    ///
+    /// On loopback (the default) anything goes. On any other address the server needs TLS
+    /// (--tls-cert, --tls-key) and an API key (--api-key-env), since its clients send patient
+    /// images; --insecure-allow-plain waives that for an isolated lab network.
     Serve {
         /// hold, scripted:NAME, adversarial:SEED[:ATTACKS[:honest=N]], replay:FILE,
-        /// manifest:FILE, usvla:DIR, or openpi://host:port (relays another server).
+        /// manifest:FILE, usvla:DIR, or openpi://HOST:PORT / openpis://HOST:PORT (relays
+        /// another server).
         #[arg(long)]
         policy: String,
         /// TCP port.
         #[arg(long, default_value_t = 8000)]
         port: u16,
-        /// Address to bind.
-        #[arg(long, default_value = "0.0.0.0")]
+        /// Address to bind (0.0.0.0 for every interface: needs TLS and an API key).
+        #[arg(long, default_value = "127.0.0.1")]
         host: String,
-        /// Require `Authorization: Api-Key <key>` with the key from this environment variable.
+        /// Require `Authorization: Api-Key <key>` with the key from this environment variable;
+        /// a client without it is refused (HTTP 401) before any observation is read.
         #[arg(long)]
         api_key_env: Option<String>,
         /// Element type of the `actions` reply.
         #[arg(long, value_enum, default_value_t = ReplyDtype::F4)]
         reply_dtype: ReplyDtype,
-        /// Serve `wss`: PEM certificate chain (needs --tls-key).
+        /// Serve TLS (clients use openpis:// or wss://): PEM certificate chain, end-entity
+        /// first (needs --tls-key). Its SHA-256 pin is printed at start.
         #[arg(long, requires = "tls_key")]
-        tls_cert: Option<std::path::PathBuf>,
+        tls_cert: Option<PathBuf>,
         /// PEM private key for --tls-cert.
         #[arg(long, requires = "tls_cert")]
-        tls_key: Option<std::path::PathBuf>,
+        tls_key: Option<PathBuf>,
+        /// Serve on a non-loopback address without TLS or without an API key: observations
+        /// (patient images) and actions cross the network unprotected.
+        #[arg(long)]
+        insecure_allow_plain: bool,
     },
     /// Health check, handshake, one inference on a synthetic observation; prints a JSON report.
     Check {
-        /// ws://, wss://, openpi:// or openpi+wss:// URL of the server.
+        /// openpi:// or ws:// (plain), openpis:// or wss:// (TLS) URL of the server.
         url: String,
         /// Send `Authorization: Api-Key <key>` with the key from this environment variable.
         #[arg(long)]
         api_key_env: Option<String>,
+        /// TLS: trust only this CA (PEM file), not the public roots; the certificate must name
+        /// the host.
+        #[arg(long, value_name = "FILE")]
+        tls_ca: Option<PathBuf>,
+        /// TLS: accept only the certificate with this SHA-256 (`SHA256:` and 64 hex digits, as
+        /// `usvla policy serve` prints it); with --tls-ca both must hold.
+        #[arg(long, value_name = "PIN")]
+        tls_pin: Option<CertificatePin>,
         /// Per-request deadline, milliseconds.
         #[arg(long, default_value_t = 5000)]
         deadline_ms: u64,
@@ -86,24 +108,33 @@ pub fn run(args: PolicyArgs) -> Result<()> {
             reply_dtype,
             tls_cert,
             tls_key,
-        } => {
-            let tls = tls_cert.zip(tls_key);
-            serve(&policy, &host, port, api_key_env, reply_dtype, tls)
-        }
+            insecure_allow_plain,
+        } => serve(&ServeArgs {
+            spec: &policy,
+            host: &host,
+            port,
+            api_key_env: api_key_env.as_deref(),
+            reply_dtype,
+            tls: tls_cert.as_deref().zip(tls_key.as_deref()),
+            insecure_allow_plain,
+        }),
         PolicyCommand::Check {
             url,
             api_key_env,
+            tls_ca,
+            tls_pin,
             deadline_ms,
             chunk_length,
             repeat,
         } => {
-            let report = check(
-                &url,
-                api_key_env.as_deref(),
-                deadline_ms,
-                chunk_length,
-                repeat.max(1),
-            )?;
+            let mut config = ClientConfig::new(&url).map_err(|e| anyhow!("{e}"))?;
+            config.api_key = api_key(api_key_env.as_deref())?;
+            config
+                .set_tls(TlsOptions::load(tls_ca.as_deref(), tls_pin).map_err(anyhow::Error::msg)?)
+                .map_err(|e| anyhow!("{e}"))?;
+            config.deadline = Duration::from_millis(deadline_ms);
+            config.chunk_length = chunk_length;
+            let report = check(config, repeat.max(1))?;
             super::print_json(&report)?;
             if report["ok"] != Json::Bool(true) {
                 bail!("policy check failed: {}", first_failure(&report));
@@ -120,13 +151,12 @@ fn api_key(var: Option<&str>) -> Result<Option<String>> {
         .transpose()
 }
 
-/// Builds a policy from a `--policy` spec: the built-ins, or `openpi://` / `ws://` / `wss://`
-/// servers (US-VLA defaults: 50 absolute roll-pitch-yaw poses).
+/// Builds a policy from a `--policy` spec: the built-ins, or `openpi://` / `openpis://` /
+/// `ws://` / `wss://` servers (US-VLA defaults: 50 absolute roll-pitch-yaw poses; a TLS
+/// server's certificate checked against the public roots: a site CA or a pin goes in a
+/// manifest's `[tls]`).
 pub fn policy_from_spec(spec: &str) -> Result<Box<dyn Policy>> {
-    if ["openpi://", "openpi+wss://", "ws://", "wss://"]
-        .iter()
-        .any(|p| spec.starts_with(p))
-    {
+    if Endpoint::is_url(spec) {
         let config = ClientConfig::new(spec).map_err(|e| anyhow!("{e}"))?;
         let client = OpenpiClient::connect(config).map_err(|e| anyhow!("{spec}: {e}"))?;
         return Ok(Box::new(client));
@@ -146,7 +176,7 @@ pub fn policy_from_spec(spec: &str) -> Result<Box<dyn Policy>> {
         Ok(policy) => Ok(policy),
         Err(policy_builtin::BuiltinError::UnknownSpec(_)) => bail!(
             "unknown policy spec {spec:?}: expected hold, scripted:NAME, adversarial:SEED[:ATTACKS[:honest=N]], replay:FILE, \
-             manifest:FILE, openpi://HOST:PORT, openpi+wss://HOST:PORT, ws://... or wss://..."
+             manifest:FILE, openpi://HOST:PORT, openpis://HOST:PORT, ws://... or wss://..."
         ),
         Err(e) => Err(anyhow!("{e}")),
     }
@@ -176,45 +206,78 @@ pub fn policy_from_manifest(path: &std::path::Path) -> Result<Box<dyn Policy>> {
     })
 }
 
-fn serve(
-    spec: &str,
-    host: &str,
+/// What `usvla policy serve` was asked for.
+struct ServeArgs<'a> {
+    spec: &'a str,
+    host: &'a str,
     port: u16,
-    api_key_env: Option<String>,
+    api_key_env: Option<&'a str>,
     reply_dtype: ReplyDtype,
-    tls: Option<(std::path::PathBuf, std::path::PathBuf)>,
-) -> Result<()> {
-    let tls = match tls {
+    tls: Option<(&'a Path, &'a Path)>,
+    insecure_allow_plain: bool,
+}
+
+fn serve(args: &ServeArgs) -> Result<()> {
+    let read = |p: &Path| std::fs::read(p).with_context(|| format!("cannot read {}", p.display()));
+    let (tls, pin) = match args.tls {
         Some((cert, key)) => {
-            let read = |p: &std::path::Path| {
-                std::fs::read(p).with_context(|| format!("cannot read {}", p.display()))
-            };
-            let config = openpi_wire::tls::server_config(&read(&cert)?, &read(&key)?)
-                .map_err(|e| anyhow!("{e}"))?;
-            Some(config)
+            let cert = read(cert)?;
+            let config =
+                openpi_wire::tls::server_config(&cert, &read(key)?).map_err(anyhow::Error::msg)?;
+            let pin = openpi_wire::tls::pem_certificate_pin(&cert).map_err(anyhow::Error::msg)?;
+            (Some(config), Some(pin))
         }
-        None => None,
+        None => (None, None),
     };
-    let scheme = if tls.is_some() { "wss" } else { "ws" };
-    let policy = policy_from_spec(spec)?;
+    let api_key = api_key(args.api_key_env)?;
+    let loopback = openpi_wire::transport::is_loopback_host(args.host);
+    let unprotected = tls.is_none() || api_key.is_none();
+    if !loopback && unprotected {
+        if !args.insecure_allow_plain {
+            bail!(
+                "refusing to serve on {} without TLS and an API key (clients send patient images): \
+                 give --tls-cert, --tls-key and --api-key-env, bind --host 127.0.0.1, or pass \
+                 --insecure-allow-plain on an isolated network",
+                args.host
+            );
+        }
+        eprintln!(
+            "usvla policy serve: WARNING: serving on {} {}: observations and actions are not protected",
+            args.host,
+            match (tls.is_some(), api_key.is_some()) {
+                (false, false) => "without TLS and without an API key",
+                (false, true) => "without TLS (the API key travels in clear)",
+                _ => "without an API key",
+            }
+        );
+    }
+    let policy = policy_from_spec(args.spec)?;
     let info = policy.info();
+    let key_required = api_key.is_some();
     let config = ServeConfig {
-        api_key: api_key(api_key_env.as_deref())?,
-        reply_dtype: match reply_dtype {
+        api_key,
+        reply_dtype: match args.reply_dtype {
             ReplyDtype::F4 => Dtype::F32,
             ReplyDtype::F8 => Dtype::F64,
         },
         tls,
         ..ServeConfig::default()
     };
-    let server = PolicyServer::bind((host, port), policy, config)
-        .with_context(|| format!("cannot bind {host}:{port}"))?;
+    let server = PolicyServer::bind((args.host, args.port), policy, config)
+        .with_context(|| format!("cannot bind {}:{}", args.host, args.port))?;
     let addr = server.local_addr()?;
+    let scheme = if pin.is_some() { "openpis" } else { "openpi" };
     eprintln!(
-        "usvla policy serve: {} ({} rows of {}) on {scheme}://{addr} (health: GET /healthz)",
+        "usvla policy serve: {} ({} rows of {}) on {scheme}://{addr}{}{} (health: GET /healthz)",
         info.name,
         info.chunk_length,
-        info.convention.row_width()
+        info.convention.row_width(),
+        pin.map_or(String::new(), |p| format!(", certificate {p}")),
+        if key_required {
+            ", API key required"
+        } else {
+            ""
+        },
     );
     tracing::info!(policy = %info.name, %addr, "serving");
     server.run().context("server stopped")
@@ -248,17 +311,9 @@ fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
 
-fn check(
-    url: &str,
-    api_key_env: Option<&str>,
-    deadline_ms: u64,
-    chunk_length: usize,
-    repeat: u32,
-) -> Result<Json> {
-    let mut config = ClientConfig::new(url).map_err(|e| anyhow!("{e}"))?;
-    config.api_key = api_key(api_key_env)?;
-    config.deadline = Duration::from_millis(deadline_ms);
-    config.chunk_length = chunk_length;
+/// Health, handshake, `repeat` inferences and the validation of the first, as a JSON report.
+fn check(config: ClientConfig, repeat: u32) -> Result<Json> {
+    let chunk_length = config.chunk_length;
     let health =
         openpi_wire::transport::health_check(&config.endpoint, &config.tls, config.connect_timeout);
     let mut report = json!({
@@ -274,7 +329,12 @@ fn check(
             return Ok(report);
         }
     };
-    report["handshake"] = json!({ "ok": true, "connect_ms": ms(start.elapsed()), "metadata": to_json(client.metadata()) });
+    report["handshake"] = json!({
+        "ok": true,
+        "connect_ms": ms(start.elapsed()),
+        "tls_certificate": client.server_certificate().map(|pin| pin.to_string()),
+        "metadata": to_json(client.metadata()),
+    });
     let observation = synthetic_observation();
     let mut round_trips = Vec::new();
     let mut first = None;
@@ -393,6 +453,12 @@ fn to_json(value: &rmpv::Value) -> Json {
 mod tests {
     use super::*;
 
+    fn local(url: &str) -> ClientConfig {
+        let mut config = ClientConfig::new(url).unwrap();
+        config.deadline = Duration::from_secs(2);
+        config
+    }
+
     #[test]
     fn check_reports_a_served_hold_policy_as_ok() {
         let server = PolicyServer::bind(
@@ -403,7 +469,7 @@ mod tests {
         .unwrap()
         .spawn()
         .unwrap();
-        let report = check(&server.url(), None, 2000, 50, 3).unwrap();
+        let report = check(local(&server.url()), 3).unwrap();
         assert_eq!(report["ok"], json!(true), "{report:#}");
         assert_eq!(report["inference"]["rows"], json!(50));
         assert_eq!(report["inference"]["cols"], json!(6));
@@ -422,7 +488,7 @@ mod tests {
         .unwrap()
         .spawn()
         .unwrap();
-        let report = check(&server.url(), None, 2000, 50, 1).unwrap();
+        let report = check(local(&server.url()), 1).unwrap();
         assert_eq!(report["ok"], json!(false));
         assert_eq!(report["validation"]["ok"], json!(false), "{report:#}");
         assert_eq!(first_failure(&report).split(':').next(), Some("validation"));
