@@ -7,7 +7,9 @@ use safety_qp::Limits;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
+mod destinations;
 mod sensors;
+pub use destinations::{PolicyDestination, destination};
 pub use sensors::{
     DepthCalibration, IgtlStream, ImageCoordinates, PixelFormat, SensorSource, SensorsConfig,
     StreamRole,
@@ -103,8 +105,16 @@ pub enum Blending {
 #[serde(deny_unknown_fields, default)]
 pub struct PolicyConfig {
     /// A `--policy` spec: `expert`, `hold`, `replay:FILE`, `usvla:DIR`, `manifest:FILE`,
-    /// `openpi://host:port`, ...
+    /// `openpis://host:port` (TLS), `openpi://host:port` (plain), ...
     pub spec: String,
+    /// The remote policy endpoints that may receive this session's patient images (images
+    /// from real sensors), e.g. `["openpis://gpu-box:8443"]`; setup refuses a remote policy
+    /// not named here (loopback and process plugins included) before connecting. In-process
+    /// policies and simulated images need no entry.
+    pub allowed_endpoints: Vec<String>,
+    /// Allow plain (`openpi://`, `ws://`) endpoints on other machines in `allowed_endpoints`:
+    /// patient images then cross the network unencrypted. For an isolated lab network only.
+    pub allow_plain_remote: bool,
     /// Chunk blending.
     pub blending: Blending,
     /// Request the next chunk when the unexecuted part of the current one falls below this
@@ -132,6 +142,8 @@ impl Default for PolicyConfig {
     fn default() -> Self {
         Self {
             spec: "expert".into(),
+            allowed_endpoints: Vec::new(),
+            allow_plain_remote: false,
             blending: Blending::WeightedAverage,
             request_below_fraction: 0.5,
             freeze_steps: 3,
@@ -453,6 +465,7 @@ impl SessionConfig {
         if p.spec.trim().is_empty() {
             return Err(bad("policy.spec", "must name a policy"));
         }
+        p.validate_allowed_endpoints()?;
         if !(p.request_below_fraction.is_finite()
             && p.request_below_fraction > 0.0
             && p.request_below_fraction <= 1.0)
@@ -590,6 +603,14 @@ mod tests {
             ),
             ("[policy]\nspec = \"\"", "policy.spec"),
             (
+                "[policy]\nallowed_endpoints = [\"http://gpu-box\"]",
+                "policy.allowed_endpoints[0]",
+            ),
+            (
+                "[policy]\nallowed_endpoints = [\"openpis://a\", \"openpi://gpu-box\"]",
+                "policy.allowed_endpoints[1]",
+            ),
+            (
                 "[policy]\nlock_step_wait_s = 0.0",
                 "policy.lock_step_wait_s",
             ),
@@ -699,6 +720,11 @@ mod tests {
         assert_eq!(trial.sensors.source, SensorSource::Openigtlink);
         trial.sensors.require_every_stream().unwrap();
         assert!(trial.task.descend_before_scan);
+        assert!(trial.sends_patient_images());
+        assert_eq!(
+            trial.policy.allowed_endpoints,
+            ["openpis://gpu-box.site.local:8443"]
+        );
     }
 
     proptest! {

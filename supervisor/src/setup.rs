@@ -81,6 +81,10 @@ pub fn prepare(
     options: &SetupOptions,
 ) -> Result<Prepared, SetupError> {
     let limits = config.effective_limits().map_err(|e| err("config", e))?;
+    // Before anything connects: patient images go only to the endpoints the config names.
+    config
+        .check_policy_destination()
+        .map_err(|e| err("policy", e))?;
     let tool = ProbeTool::default();
     if config.sensors.source == SensorSource::V4l2 {
         return Err(err(
@@ -310,4 +314,29 @@ pub fn default_session_id() -> String {
     let utc = crate::session::utc_now();
     let compact: String = utc.chars().filter(|c| c.is_ascii_alphanumeric()).collect();
     format!("usvla-{compact}-{}", std::process::id())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_remote_policy_off_the_allow_list_is_refused_before_anything_connects() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/trial.example.toml");
+        let mut config = SessionConfig::from_file(&path).unwrap();
+        config.policy.spec = "openpis://elsewhere.example:8443".into();
+        let factory = |spec: &str| -> Result<Box<dyn Policy>, String> {
+            panic!("setup built the policy {spec} it had to refuse")
+        };
+        let operator = Box::new(crate::operator::ScriptedOperator::new(None));
+        let e = prepare(config, &factory, operator, &SetupOptions::default())
+            .err()
+            .expect("the endpoint is not on the list");
+        assert_eq!(e.part, "policy");
+        assert!(
+            e.reason
+                .contains("wss://elsewhere.example:8443/ may not receive patient images"),
+            "{e}"
+        );
+    }
 }

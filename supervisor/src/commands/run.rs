@@ -86,6 +86,7 @@ fn dry_run(config: &SessionConfig, seconds: f64) -> anyhow::Result<ExitCode> {
     }
     config.sensors.require_every_stream()?;
     config.effective_limits()?;
+    config.check_policy_destination()?;
     let policy = if config.policy.spec == "expert" {
         serde_json::json!({ "name": "expert", "note": "built from the scene at setup" })
     } else {
