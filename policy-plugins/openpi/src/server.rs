@@ -51,7 +51,8 @@ pub struct ServeConfig {
     pub handshake_timeout: Duration,
     /// Serve `wss` with this TLS configuration (see [`crate::tls::server_config`]).
     pub tls: Option<Arc<rustls::ServerConfig>>,
-    /// Connections served at once; further ones get `503 Service Unavailable`.
+    /// Connections served at once; further ones get `503 Service Unavailable` (with TLS: are
+    /// closed).
     pub max_connections: usize,
 }
 
@@ -130,10 +131,14 @@ impl PolicyServer {
                     if shared.active.fetch_add(1, Ordering::SeqCst) >= shared.config.max_connections
                     {
                         shared.active.fetch_sub(1, Ordering::SeqCst);
-                        let _ = stream.set_write_timeout(Some(Duration::from_secs(1)));
-                        let _ = stream.write_all(
-                            b"HTTP/1.1 503 Service Unavailable\r\nContent-Length: 0\r\nConnection: close\r\n\r\n",
-                        );
+                        // A TLS client would take plain text for a broken server: it only
+                        // sees the connection close.
+                        if shared.config.tls.is_none() {
+                            let _ = stream.set_write_timeout(Some(Duration::from_secs(1)));
+                            let _ = stream.write_all(
+                                b"HTTP/1.1 503 Service Unavailable\r\nContent-Length: 0\r\nConnection: close\r\n\r\n",
+                            );
+                        }
                         continue;
                     }
                     let peer = stream

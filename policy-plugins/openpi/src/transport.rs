@@ -264,6 +264,11 @@ fn handshake(
                     options,
                     &endpoint.host,
                 )),
+                None if e.kind() == io::ErrorKind::UnexpectedEof => OpenError::Connect(format!(
+                    "{} closed the connection during the TLS handshake (a plain ws:// server, \
+                     or one at its connection limit?)",
+                    endpoint.authority()
+                )),
                 None => {
                     OpenError::Connect(format!("TLS handshake with {}: {e}", endpoint.authority()))
                 }

@@ -275,3 +275,25 @@ fn api_keys_work_over_tls() {
     let mut c = connect(&url, pinned(), Some("k3y")).unwrap();
     assert_eq!(c.infer(&observation()).unwrap().actions.len(), 50);
 }
+
+#[test]
+fn a_tls_server_at_its_connection_limit_closes_instead_of_answering_in_plain_text() {
+    let (cert, key) = server_certificate(None, &["localhost"]);
+    let config = ServeConfig {
+        tls: Some(tls::server_config(cert.as_bytes(), key.as_bytes()).unwrap()),
+        max_connections: 1,
+        ..ServeConfig::default()
+    };
+    let (server, _) = serve("capped", false, config);
+    let url = format!("openpis://localhost:{}", server.addr().port());
+    let _first = connect(&url, trust(None, Some(pin_of(&cert))), None).unwrap();
+    let mut second = client(&url);
+    second.set_tls(trust(None, Some(pin_of(&cert)))).unwrap();
+    second.backoff.attempts = 1;
+    let e = OpenpiClient::connect(second).err().expect("over the cap");
+    assert!(
+        e.to_string()
+            .contains("closed the connection during the TLS handshake"),
+        "{e}"
+    );
+}
