@@ -4,6 +4,10 @@
 //! Each request has a deadline; a reply that misses it is an error and the connection is
 //! dropped (a late reply can never be mistaken for the next one). The next request reconnects
 //! with exponential backoff, and refuses a server whose metadata changed in between.
+//!
+//! An `openpis://` / `wss://` endpoint is only ever reached over TLS with its certificate
+//! checked ([`crate::tls`]): a refused certificate or API key (HTTP 401) is a one-line error
+//! that is not retried, and there is no fallback to plain.
 
 use std::io;
 use std::time::{Duration, Instant};

@@ -25,7 +25,8 @@ pub struct DemoArgs {
     #[arg(long, default_value = "heldout-22.9")]
     pub subject: String,
     /// Policy spec: expert, hold, scripted:NAME, adversarial:SEED[:ATTACKS[:honest=N]],
-    /// replay:FILE, usvla:DIR, manifest:FILE, openpi://HOST:PORT.
+    /// replay:FILE, usvla:DIR, manifest:FILE, openpis://HOST:PORT (TLS), openpi://HOST:PORT
+    /// (plain, for loopback).
     #[arg(long, default_value = "expert")]
     pub policy: String,
     /// Directory for the audit log.

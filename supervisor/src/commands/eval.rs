@@ -12,7 +12,8 @@ use supervisor::evaluation::{self, EvalPlan};
 #[derive(Args)]
 pub struct EvalArgs {
     /// Policy spec: expert, hold, scripted:NAME, adversarial:SEED[:ATTACKS[:honest=N]],
-    /// replay:FILE, usvla:DIR, manifest:FILE, openpi://HOST:PORT.
+    /// replay:FILE, usvla:DIR, manifest:FILE, openpis://HOST:PORT (TLS), openpi://HOST:PORT
+    /// (plain, for loopback).
     #[arg(long)]
     pub policy: String,
     /// Task numbers, comma separated.

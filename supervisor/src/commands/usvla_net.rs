@@ -61,7 +61,7 @@ pub struct InitArgs {
 /// Arguments of `usvla policy infer`.
 #[derive(Args, Debug)]
 pub struct InferArgs {
-    /// Policy spec (usvla:DIR, hold, openpi://HOST:PORT, ...).
+    /// Policy spec (usvla:DIR, hold, openpis://HOST:PORT, openpi://HOST:PORT, ...).
     #[arg(long)]
     policy: String,
     /// Observation JSON (see the module documentation).
