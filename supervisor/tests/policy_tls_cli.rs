@@ -200,3 +200,26 @@ fn check_trusts_the_site_ca_or_the_pin_and_sends_the_key() {
     assert!(stderr.contains("not a certificate pin"), "{stderr}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn a_dry_run_refuses_a_policy_endpoint_off_the_allow_list() {
+    let dir = temp_dir("dry-run");
+    let trial = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/trial.example.toml");
+    let text = std::fs::read_to_string(trial).unwrap().replace(
+        "spec = \"manifest:../plugins/us-vla.toml\"",
+        "spec = \"openpis://elsewhere.example:8443\"",
+    );
+    let config = dir.join("site.toml");
+    std::fs::write(&config, text).unwrap();
+    let (code, _, stderr) = usvla(
+        &["run", "--config", config.to_str().unwrap(), "--dry-run"],
+        None,
+    );
+    assert_eq!(code, 2, "{stderr}");
+    assert_eq!(
+        stderr.trim_end(),
+        "usvla: config field `policy.allowed_endpoints`: wss://elsewhere.example:8443/ may not \
+         receive patient images: list it in `allowed_endpoints`"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
