@@ -251,15 +251,37 @@ fn a_raw_client_reads_the_servers_v1_frames() {
     }
 }
 
+/// Each whole message of a byte stream as (type name, offset just past its body), from the
+/// 58-byte header's layout alone: version (2), type (12), device (20), time stamp (8), body
+/// size (8, big-endian), CRC (8).
+fn message_ends(bytes: &[u8]) -> Vec<([u8; 12], usize)> {
+    let mut ends = Vec::new();
+    let mut at = 0;
+    while at + 58 <= bytes.len() {
+        let kind: [u8; 12] = bytes[at + 2..at + 14].try_into().unwrap();
+        let body = u64::from_be_bytes(bytes[at + 42..at + 50].try_into().unwrap()) as usize;
+        at += 58 + body;
+        if at > bytes.len() {
+            break;
+        }
+        ends.push((kind, at));
+    }
+    ends
+}
+
 #[test]
 fn a_recorded_byte_stream_replays_through_the_same_parser() {
     // Record what a server sends (as tshark on the port or our own log would), then replay it.
     let server = FrameServer::bind("127.0.0.1:0", no_requests()).unwrap();
     let mut client = TcpStream::connect(server.local_addr()).unwrap();
     wait_until("the client", || server.stats().clients == 1);
+    // One frame at a time: five at once could overflow the client's queue of four.
     for n in 1..=5 {
+        let sent = server.stats().sent;
         server.broadcast(frame("US", n, 16));
+        wait_until("the frame's write", || server.stats().sent > sent);
     }
+    assert_eq!(server.stats().dropped, 0, "every frame was written");
     client
         .set_read_timeout(Some(Duration::from_millis(400)))
         .unwrap();
@@ -275,8 +297,15 @@ fn a_recorded_byte_stream_replays_through_the_same_parser() {
             Err(_) => {}
         }
     }
-    // Cut the recording mid-message, as a capture stopped at any moment would be.
-    recorded.truncate(recorded.len() - 7);
+    // Cut the recording inside the fifth image, as a capture stopped at any moment would be
+    // (keep-alives may follow it in the recording, so its end is found from the headers).
+    let fifth_image_end = message_ends(&recorded)
+        .into_iter()
+        .filter(|(kind, _)| kind == b"IMAGE\0\0\0\0\0\0\0")
+        .nth(4)
+        .map(|(_, end)| end)
+        .expect("five images recorded");
+    recorded.truncate(fifth_image_end - 7);
     let out = openigtlink::replay(&recorded, Default::default());
     let frames: Vec<u8> = out
         .iter()
