@@ -79,22 +79,7 @@ for _ in 1 2 3 4 5; do
     ROUNDS+=("$("$PY" "$HERE/openpi_client_vs_usvla.py" "$P1" 40)")
     ROUNDS+=("$("$USVLA" policy check "ws://127.0.0.1:$P1" --repeat 40)")
 done
-printf '%s\n' "${ROUNDS[@]}" | "$PY" -c '
-import json, statistics, sys
-text, docs, dec, i = sys.stdin.read(), [], json.JSONDecoder(), 0
-while i < len(text):
-    if text[i].isspace():
-        i += 1
-        continue
-    doc, i = dec.raw_decode(text, i)
-    docs.append(doc)
-py = [t for d in docs if "python_openpi_client_round_trip_ms" in d for t in d["python_openpi_client_round_trip_ms"]["samples"]]
-ours = [t for d in docs if "inference" in d for t in d["inference"]["round_trip_ms"]["samples"]]
-print(json.dumps({"samples_each": len(ours),
-                  "usvla_client_median_ms": round(statistics.median(ours), 3),
-                  "python_openpi_client_median_ms": round(statistics.median(py), 3),
-                  "python_over_usvla_ratio": round(statistics.median(py) / statistics.median(ours), 2)}))
-'
+printf '%s\n' "${ROUNDS[@]}" | "$PY" "$HERE/round_medians.py" clients
 echo "== 4. Python openpi-client with api_key -> usvla policy serve --api-key-env, ws and wss"
 P3=$(free_port)
 "$USVLA" policy serve --policy hold --host 127.0.0.1 --port "$P3" --api-key-env USVLA_PEER_KEY 2>"$TMP/serve-key.log" &
@@ -150,19 +135,5 @@ for _ in 1 2 3; do
     ROUNDS+=("$("$USVLA" policy check "ws://127.0.0.1:$P1" --repeat 40)")
     ROUNDS+=("$("$USVLA" policy check "openpis://localhost:$P4" --tls-ca "$TMP/ca.pem" --api-key-env USVLA_PEER_KEY --repeat 40)")
 done
-printf '%s\n' "${ROUNDS[@]}" | "$PY" -c '
-import json, statistics, sys
-text, docs, dec, i = sys.stdin.read(), [], json.JSONDecoder(), 0
-while i < len(text):
-    if text[i].isspace():
-        i += 1
-        continue
-    doc, i = dec.raw_decode(text, i)
-    docs.append(doc)
-def stats(scheme):
-    runs = [d for d in docs if d["url"].startswith(scheme + "://")]
-    return {"connect_ms_median": round(statistics.median(d["handshake"]["connect_ms"] for d in runs), 3),
-            "round_trip_ms_median": round(statistics.median(t for d in runs for t in d["inference"]["round_trip_ms"]["samples"]), 3)}
-print(json.dumps({"ws": stats("ws"), "wss_with_api_key": stats("wss")}))
-'
+printf '%s\n' "${ROUNDS[@]}" | "$PY" "$HERE/round_medians.py" tls
 echo "policy-plugins peer: all checks passed"

@@ -97,12 +97,10 @@ pub fn force(data: &SessionData) -> Figure {
         title: "Contact force".into(),
         x: time_axis(),
         y: Axis::new("force along the probe axis", "N"),
-        series: vec![Series {
-            name: "measured, each tick".into(),
-            colour: MEASURED,
-            style: Style::Line,
-            points: data.ticks.iter().map(|t| (t.t_s, t.force_n)).collect(),
-        }],
+        series: vec![measured_line(
+            "measured, each tick",
+            data.ticks.iter().map(|t| (t.t_s, t.force_n)).collect(),
+        )],
         limits,
     }
 }
@@ -121,12 +119,10 @@ pub fn tilt(data: &SessionData) -> Figure {
         title: "Probe tilt".into(),
         x: time_axis(),
         y: Axis::new("tilt from the estimated skin normal", "°"),
-        series: vec![Series {
-            name: "measured, each tick".into(),
-            colour: MEASURED,
-            style: Style::Line,
-            points: data.ticks.iter().map(|t| (t.t_s, t.tilt_deg)).collect(),
-        }],
+        series: vec![measured_line(
+            "measured, each tick",
+            data.ticks.iter().map(|t| (t.t_s, t.tilt_deg)).collect(),
+        )],
         limits,
     }
 }
@@ -152,12 +148,10 @@ pub fn speed(data: &SessionData) -> Figure {
         title: "TCP speed".into(),
         x: time_axis(),
         y: Axis::new("speed", "mm/s"),
-        series: vec![Series {
-            name: "measured, per tick period".into(),
-            colour: MEASURED,
-            style: Style::Line,
-            points: data.speed_mm_s.clone(),
-        }],
+        series: vec![measured_line(
+            "measured, per tick period",
+            data.speed_mm_s.clone(),
+        )],
         limits,
     }
 }
@@ -209,4 +203,14 @@ pub fn interventions(data: &SessionData) -> Option<Figure> {
         ],
         limits: Vec::new(),
     })
+}
+
+/// The measured quantity as a line.
+fn measured_line(name: &str, points: Vec<(f64, f64)>) -> Series {
+    Series {
+        name: name.into(),
+        colour: MEASURED,
+        style: Style::Line,
+        points,
+    }
 }

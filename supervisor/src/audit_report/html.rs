@@ -604,66 +604,72 @@ fn filter_section(out: &mut String, summary: &SessionSummary, data: &SessionData
 }
 
 fn events_section(out: &mut String, data: &SessionData) {
-    out.push_str(
-        r#"<section id="events"><h2>Faults, operator actions and warnings</h2><h3>Faults</h3>"#,
-    );
-    if data.faults.is_empty() {
-        out.push_str(r#"<p class="note">None.</p>"#);
-    } else {
-        out.push_str(
-            "<table><tr><th>time (s)</th><th>source</th><th>code</th><th>message</th></tr>",
-        );
-        for f in &data.faults {
-            let _ = write!(
-                out,
-                r#"<tr><td class="num">{:.2}</td><td>{}</td><td>{}</td><td>{}</td></tr>"#,
-                data.seconds(f.robot_time_ns),
-                escape(&f.source),
-                escape(&f.code),
-                escape(&f.message)
-            );
-        }
-        out.push_str("</table>");
-    }
+    out.push_str(r#"<section id="events"><h2>Faults, operator actions and warnings</h2>"#);
+    let faults = data.faults.iter().map(|f| {
+        let cells = [&f.source, &f.code, &f.message];
+        (
+            data.seconds(f.robot_time_ns),
+            cells.map(|c| escape(c)).to_vec(),
+        )
+    });
+    timed_table(out, "Faults", &["source", "code", "message"], faults);
     left_out(out, data.left_out[1], "faults");
-    out.push_str("<h3>Operator actions</h3>");
-    if data.operator_actions.is_empty() {
-        out.push_str(r#"<p class="note">None.</p>"#);
-    } else {
-        out.push_str(
-            "<table><tr><th>time (s)</th><th>operator</th><th>action</th><th>detail</th></tr>",
-        );
-        for a in &data.operator_actions {
-            let _ = write!(
-                out,
-                r#"<tr><td class="num">{:.2}</td><td>{}</td><td>{}</td><td>{}</td></tr>"#,
-                data.seconds(a.robot_time_ns),
-                escape(&a.operator),
-                escape(&a.action),
-                escape(&a.detail)
-            );
-        }
-        out.push_str("</table>");
-    }
+    let actions = data.operator_actions.iter().map(|a| {
+        let cells = [&a.operator, &a.action, &a.detail];
+        (
+            data.seconds(a.robot_time_ns),
+            cells.map(|c| escape(c)).to_vec(),
+        )
+    });
+    timed_table(
+        out,
+        "Operator actions",
+        &["operator", "action", "detail"],
+        actions,
+    );
     left_out(out, data.left_out[0], "operator actions");
-    out.push_str("<h3>Log lines at warning level or above</h3>");
-    if data.warnings.is_empty() {
-        out.push_str(r#"<p class="note">None.</p>"#);
-    } else {
-        out.push_str("<table><tr><th>time (s)</th><th>from</th><th>message</th></tr>");
-        for line in &data.warnings {
-            let _ = write!(
-                out,
-                r#"<tr><td class="num">{:.2}</td><td>{}</td><td>{}</td></tr>"#,
-                data.seconds(line.timestamp.to_ns()),
-                escape(&line.name),
-                escape(&line.message)
-            );
-        }
-        out.push_str("</table>");
-    }
+    let warnings = data.warnings.iter().map(|line| {
+        let cells = [&line.name, &line.message];
+        (
+            data.seconds(line.timestamp.to_ns()),
+            cells.map(|c| escape(c)).to_vec(),
+        )
+    });
+    timed_table(
+        out,
+        "Log lines at warning level or above",
+        &["from", "message"],
+        warnings,
+    );
     left_out(out, data.left_out[2], "log lines");
     out.push_str("</section>");
+}
+
+/// A headed table of events by robot time (the cells already escaped), or "None.".
+fn timed_table(
+    out: &mut String,
+    heading: &str,
+    columns: &[&str],
+    rows: impl ExactSizeIterator<Item = (f64, Vec<String>)>,
+) {
+    let _ = write!(out, "<h3>{heading}</h3>");
+    if rows.len() == 0 {
+        out.push_str(r#"<p class="note">None.</p>"#);
+        return;
+    }
+    out.push_str("<table><tr><th>time (s)</th>");
+    for column in columns {
+        let _ = write!(out, "<th>{column}</th>");
+    }
+    out.push_str("</tr>");
+    for (time_s, cells) in rows {
+        let _ = write!(out, r#"<tr><td class="num">{time_s:.2}</td>"#);
+        for cell in cells {
+            let _ = write!(out, "<td>{cell}</td>");
+        }
+        out.push_str("</tr>");
+    }
+    out.push_str("</table>");
 }
 
 fn frames_section(out: &mut String, frames: &[KeyFrame]) {
