@@ -16,7 +16,7 @@ use crate::kinematics::{Joints, Ur7e};
 const MAX_TRIANGLES: u32 = 1_000_000;
 
 /// Errors loading geometry.
-#[derive(Debug, thiserror::Error)]
+#[derive(Clone, Debug, thiserror::Error)]
 pub enum GeometryError {
     /// The STL bytes are malformed.
     #[error("STL {name}: {why}")]
@@ -100,6 +100,10 @@ pub struct LinkHull {
     pub frame: usize,
     mesh_in_link: Isometry3<f64>,
     hull: ConvexPolyhedron,
+    /// Centre of a sphere enclosing the hull, in the mesh frame.
+    bound_centre: Vector3<f64>,
+    /// Radius of that sphere, m.
+    bound_radius_m: f64,
 }
 
 /// The arm's collision geometry.
@@ -179,14 +183,44 @@ impl ArmGeometry {
                 .collect();
             let hull = ConvexPolyhedron::from_convex_hull(&pts)
                 .ok_or_else(|| GeometryError::Degenerate(name.into()))?;
+            let vertices: Vec<Vector3<f64>> = hull
+                .points()
+                .iter()
+                .map(|p| Vector3::new(p.x, p.y, p.z))
+                .collect();
+            let bound_centre = vertices.iter().sum::<Vector3<f64>>() / vertices.len() as f64;
+            let bound_radius_m = vertices
+                .iter()
+                .map(|v| (v - bound_centre).norm())
+                .fold(0.0, f64::max);
             links.push(LinkHull {
                 name,
                 frame,
                 mesh_in_link,
                 hull,
+                bound_centre,
+                bound_radius_m,
             });
         }
         Ok(Self { links })
+    }
+
+    /// The shipped geometry, built once per process (the meshes are part of the binary).
+    pub fn shared() -> Result<&'static Self, GeometryError> {
+        static SHIPPED: std::sync::OnceLock<Result<ArmGeometry, GeometryError>> =
+            std::sync::OnceLock::new();
+        SHIPPED
+            .get_or_init(Self::shipped)
+            .as_ref()
+            .map_err(Clone::clone)
+    }
+
+    /// The hulls placed at joints `q`, for many queries at one configuration.
+    pub fn placed(&self, kin: &Ur7e, q: &Joints) -> PlacedArm<'_> {
+        PlacedArm {
+            links: &self.links,
+            poses: self.hull_poses(kin, q),
+        }
     }
 
     /// The links.
@@ -272,6 +306,43 @@ impl ArmGeometry {
     }
 }
 
+/// The arm's hulls at one joint configuration ([`ArmGeometry::placed`]).
+pub struct PlacedArm<'a> {
+    links: &'a [LinkHull],
+    poses: Vec<Isometry3<f64>>,
+}
+
+impl PlacedArm<'_> {
+    /// Whether a ball of `radius_m` about `centre` (base frame) touches or overlaps any hull.
+    /// A hull whose enclosing sphere lies farther than `radius_m` from the ball is skipped
+    /// without the exact query: every point of the hull is inside that sphere, so it cannot
+    /// touch the ball.
+    pub fn ball_touches(&self, centre: &Vector3<f64>, radius_m: f64) -> bool {
+        let ball = parry3d_f64::shape::Ball::new(radius_m);
+        let at = to_pose(&Isometry3::translation(centre.x, centre.y, centre.z));
+        self.links.iter().zip(&self.poses).any(|(l, pose)| {
+            let bound = pose * nalgebra::Point3::from(l.bound_centre);
+            if (bound.coords - centre).norm() > l.bound_radius_m + radius_m {
+                return false;
+            }
+            query::distance(&to_pose(pose), &l.hull, &at, &ball).is_ok_and(|d| d.distance <= 0.0)
+        })
+    }
+
+    /// The hulls' vertices in the base frame, per link name.
+    pub fn vertices(&self) -> impl Iterator<Item = (&'static str, Vec<Vector3<f64>>)> + '_ {
+        self.links.iter().zip(&self.poses).map(|(l, pose)| {
+            let vertices = l
+                .hull
+                .points()
+                .iter()
+                .map(|p| (pose * nalgebra::Point3::new(p.x, p.y, p.z)).coords)
+                .collect();
+            (l.name, vertices)
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -342,6 +413,56 @@ mod tests {
             )
             .unwrap();
         assert!(far.distance_m > 0.5);
+    }
+
+    #[test]
+    fn the_placed_arm_agrees_with_the_exact_distance_for_balls_anywhere_near_it() {
+        // The bounding-sphere shortcut must never change the answer of the exact query.
+        let kin = Ur7e::shipped();
+        let g = ArmGeometry::shared().unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let (mut touching, mut clear) = (0, 0);
+        for _ in 0..40 {
+            let q: Joints = std::array::from_fn(|_| rng.random_range(-3.0..3.0));
+            let placed = g.placed(&kin, &q);
+            let near: Vec<Vector3<f64>> = placed.vertices().flat_map(|(_, v)| v).collect();
+            for _ in 0..100 {
+                // About a random hull vertex: inside, on and outside the hulls.
+                let c = near[rng.random_range(0..near.len())]
+                    + Vector3::from_fn(|_, _| rng.random_range(-0.1..0.1));
+                let r = rng.random_range(0.005..0.08);
+                let exact = g
+                    .distance_to(
+                        &kin,
+                        &q,
+                        &Ball::new(r),
+                        &Isometry3::translation(c.x, c.y, c.z),
+                        false,
+                    )
+                    .unwrap()
+                    .distance_m
+                    <= 0.0;
+                assert_eq!(
+                    placed.ball_touches(&c, r),
+                    exact,
+                    "q {q:?} centre {c:?} r {r}"
+                );
+                if exact { touching += 1 } else { clear += 1 }
+            }
+        }
+        assert!(
+            touching > 50 && clear > 50,
+            "{touching} touching, {clear} clear"
+        );
+        let vertices: usize = placed_vertices(g, &kin);
+        assert!(vertices > 7 * 4, "{vertices}");
+    }
+
+    fn placed_vertices(g: &ArmGeometry, kin: &Ur7e) -> usize {
+        g.placed(kin, &[0.0; 6])
+            .vertices()
+            .map(|(_, v)| v.len())
+            .sum()
     }
 
     #[test]

@@ -227,41 +227,51 @@ impl Region {
 /// The robot as seen by the depth camera: its link hulls at joints `q` and the probe between
 /// the flange and the TCP. Depth points on it are not skin.
 pub struct ArmMask<'a> {
-    /// Kinematics (with the probe tool).
-    pub kinematics: &'a hw_ur7e::Ur7e,
-    /// Collision hulls.
-    pub geometry: &'a hw_ur7e::geometry::ArmGeometry,
-    /// Joints when the depth frame was taken, rad.
-    pub q_rad: [f64; 6],
-    /// Points closer than this to a link hull are the arm's, m.
-    pub margin_m: f64,
-    /// Radius of the probe body around the flange-to-TCP segment, m.
-    pub probe_radius_m: f64,
+    arm: hw_ur7e::geometry::PlacedArm<'a>,
+    flange: Vector3<f64>,
+    tcp: Vector3<f64>,
+    probe_axis: Vector3<f64>,
+    margin_m: f64,
+    probe_radius_m: f64,
 }
 
-impl ArmMask<'_> {
+impl<'a> ArmMask<'a> {
+    /// The mask of the arm at joints `q_rad` (when the depth frame was taken): points closer
+    /// than `margin_m` to a link hull, or than `probe_radius_m` to the flange-to-TCP segment,
+    /// are the robot's.
+    pub fn new(
+        kinematics: &hw_ur7e::Ur7e,
+        geometry: &'a hw_ur7e::geometry::ArmGeometry,
+        q_rad: [f64; 6],
+        margin_m: f64,
+        probe_radius_m: f64,
+    ) -> Self {
+        let tcp_pose = kinematics.fk(&q_rad);
+        ArmMask {
+            arm: geometry.placed(kinematics, &q_rad),
+            flange: kinematics.flange(&q_rad).translation.vector,
+            tcp: tcp_pose.translation.vector,
+            probe_axis: tcp_pose.rotation * Vector3::z(),
+            margin_m,
+            probe_radius_m,
+        }
+    }
+
     /// Whether `p` lies on the arm or the probe. Registration runs with the probe hovering
     /// clear of the skin, so everything behind the plane of the probe face (on the arm's side
     /// of it) is taken to be the robot too.
     pub fn covers(&self, p: &[f64; 3]) -> bool {
         let point = Vector3::from(*p);
-        let flange = self.kinematics.flange(&self.q_rad).translation.vector;
-        let tcp_pose = self.kinematics.fk(&self.q_rad);
-        let tcp = tcp_pose.translation.vector;
-        if (point - tcp).dot(&(tcp_pose.rotation * Vector3::z())) <= 0.0 {
+        if (point - self.tcp).dot(&self.probe_axis) <= 0.0 {
             return true;
         }
         // Distance from p to the segment flange..tcp: clamp the projection onto the segment.
-        let axis = tcp - flange;
-        let s = ((point - flange).dot(&axis) / axis.norm_squared().max(1e-12)).clamp(0.0, 1.0);
-        if (point - (flange + axis * s)).norm() <= self.probe_radius_m {
+        let axis = self.tcp - self.flange;
+        let s = ((point - self.flange).dot(&axis) / axis.norm_squared().max(1e-12)).clamp(0.0, 1.0);
+        if (point - (self.flange + axis * s)).norm() <= self.probe_radius_m {
             return true;
         }
-        let ball = parry3d_f64::shape::Ball::new(self.margin_m);
-        let at = nalgebra::Isometry3::translation(p[0], p[1], p[2]);
-        self.geometry
-            .distance_to(self.kinematics, &self.q_rad, &ball, &at, false)
-            .is_ok_and(|d| d.distance_m <= 0.0)
+        self.arm.ball_touches(&point, self.margin_m)
     }
 }
 

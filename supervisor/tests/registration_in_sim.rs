@@ -18,13 +18,7 @@ fn the_registered_surface_matches_the_true_skin_within_millimetres() {
             .unwrap();
         let kin = hw_ur7e::Ur7e::with_probe(&hw_ur7e::ProbeTool::default());
         let geometry = hw_ur7e::geometry::ArmGeometry::shipped().unwrap();
-        let mask = ArmMask {
-            kinematics: &kin,
-            geometry: &geometry,
-            q_rad: scene.ready_q_rad,
-            margin_m: 0.03,
-            probe_radius_m: 0.04,
-        };
+        let mask = ArmMask::new(&kin, &geometry, scene.ready_q_rad, 0.03, 0.04);
         let surface =
             RegisteredSurface::fit(&depth, scene.region.scaled(2.0), Some(&mask)).unwrap();
         let truth = GroundTruth::new(scene.patient.clone(), scene.task.clone());
@@ -93,13 +87,7 @@ fn the_survey_bounds_the_true_skin_normal_on_every_task() {
             let fit_region = scene.region.scaled(2.0);
             let view = |sensors: &mut SimSensors, which: DepthView, pose, q, t| {
                 let depth = sensors.depth(which, pose, t).unwrap();
-                let mask = ArmMask {
-                    kinematics: &kin,
-                    geometry: &geometry,
-                    q_rad: q,
-                    margin_m: 0.03,
-                    probe_radius_m: 0.04,
-                };
+                let mask = ArmMask::new(&kin, &geometry, q, 0.03, 0.04);
                 skin_points(&depth, &fit_region, Some(&mask), which.min_upward_normal()).unwrap()
             };
             let ready = scene.ready_pose;

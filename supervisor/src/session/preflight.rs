@@ -153,14 +153,14 @@ impl Run {
             .sensors()
             .depth(view, &s.tcp_pose, s.timestamp_s)
             .map_err(|e| e.to_string())?;
-        let geometry = hw_ur7e::geometry::ArmGeometry::shipped().map_err(|e| e.to_string())?;
-        let mask = ArmMask {
-            kinematics: &self.kin,
-            geometry: &geometry,
-            q_rad: s.q,
-            margin_m: ARM_MASK_MARGIN_M,
-            probe_radius_m: PROBE_MASK_RADIUS_M,
-        };
+        let geometry = hw_ur7e::geometry::ArmGeometry::shared().map_err(|e| e.to_string())?;
+        let mask = ArmMask::new(
+            &self.kin,
+            geometry,
+            s.q,
+            ARM_MASK_MARGIN_M,
+            PROBE_MASK_RADIUS_M,
+        );
         let region = self.region.scaled(FIT_REGION_SCALE);
         skin_points(&depth, &region, Some(&mask), view.min_upward_normal())
             .map_err(|e| e.to_string())
