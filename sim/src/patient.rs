@@ -133,6 +133,15 @@ impl HeightMap {
 /// A face point closer than this to the skin (gel layer) still couples acoustically, m.
 pub const GEL_TOLERANCE_M: f64 = 0.0005;
 
+/// The top surface over one point of the bed ([`VirtualPatient::surface_at`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SurfacePoint {
+    /// Base-frame height, m.
+    pub height_m: f64,
+    /// Whether it is the patient's skin (else the bed top).
+    pub skin: bool,
+}
+
 /// The virtual patient: subject, anatomy, pose on the bed, breathing and sudden motion.
 #[derive(Clone, Debug)]
 pub struct VirtualPatient {
@@ -272,14 +281,9 @@ impl VirtualPatient {
         let mut heights_m = Vec::with_capacity(nx * ny);
         for iy in 0..ny {
             for ix in 0..nx {
-                let b = Point3::new(
-                    x_range.0 + ix as f64 * spacing_m,
-                    y_range.0 + iy as f64 * spacing_m,
-                    0.0,
-                );
-                let p = patient.inverse_transform_point(&b);
-                let z = self.anatomy.torso.surface_z(p.x, p.y, s).unwrap_or(0.0);
-                heights_m.push((patient * Point3::new(p.x, p.y, z)).z);
+                let x = x_range.0 + ix as f64 * spacing_m;
+                let y = y_range.0 + iy as f64 * spacing_m;
+                heights_m.push(self.surface_under(&patient, s, x, y).height_m);
             }
         }
         HeightMap {
@@ -288,6 +292,26 @@ impl VirtualPatient {
             nx,
             ny,
             heights_m,
+        }
+    }
+
+    /// The top surface over base-frame `(x, y)` at `time_s`: the skin where the torso is, the
+    /// bed top elsewhere.
+    pub fn surface_at(&self, x: f64, y: f64, time_s: f64) -> SurfacePoint {
+        self.surface_under(
+            &self.patient_pose_at(time_s),
+            self.breathing_state(time_s),
+            x,
+            y,
+        )
+    }
+
+    fn surface_under(&self, patient: &Isometry3<f64>, s: f64, x: f64, y: f64) -> SurfacePoint {
+        let p = patient.inverse_transform_point(&Point3::new(x, y, 0.0));
+        let skin = self.anatomy.torso.surface_z(p.x, p.y, s);
+        SurfacePoint {
+            height_m: (patient * Point3::new(p.x, p.y, skin.unwrap_or(0.0))).z,
+            skin: skin.is_some(),
         }
     }
 

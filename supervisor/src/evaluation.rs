@@ -72,6 +72,7 @@ pub fn policy_uses_images(spec: &str) -> bool {
         || spec == "hold"
         || spec.starts_with("scripted:")
         || spec.starts_with("adversarial:")
+        || spec.starts_with("random:")
         || spec.starts_with("replay:"))
 }
 

@@ -20,13 +20,16 @@
 //! record`: expert demonstrations in the virtual patient), [`perturbation`] (seeded bumps of
 //! the executed targets for recovery demonstrations), [`plot`] (figures as SVG and PNG),
 //! [`audit_report`] (`usvla audit report`: a session's HTML page for the trial record), [`risk`]
-//! (the hazard analysis traced to code and tests, and the SOUP list).
+//! (the hazard analysis traced to code and tests, and the SOUP list), [`world`] (the twin's world
+//! measured beside a session: true force, tilt, speed, joints, clearance), [`campaign`] (`usvla
+//! campaign`: thousands of random and hostile sessions judged by the world).
 //!
 //! This crate must never send the arm anything but a `safety_qp::VerifiedCommand` (the driver's
 //! motion API takes nothing else), never keep moving when the audit log refuses a record, and
 //! never let a policy, a sensor or an operator block the tick loop.
 
 pub mod audit_report;
+pub mod campaign;
 pub mod chunks;
 pub mod config;
 pub mod dataset;
@@ -48,6 +51,7 @@ pub mod setup;
 pub mod state;
 pub mod survey;
 pub mod twin_frames;
+pub mod world;
 
 /// Supervisor tick rate, Hz (DESIGN.md section 3).
 pub const TICK_HZ: f64 = 15.0;

@@ -24,6 +24,8 @@ enum Command {
     Run(commands::run::RunArgs),
     /// The paper's evaluation protocol through the full stack.
     Eval(commands::eval::EvalArgs),
+    /// Safety campaign: thousands of random and hostile sessions judged in the twin's world.
+    Campaign(commands::campaign::CampaignArgs),
     /// Expert demonstrations in the virtual patient as a LeRobot v3.0 dataset.
     Record(commands::record::RecordArgs),
     /// The safety filter as a command-line tool.
@@ -56,6 +58,7 @@ fn main() -> ExitCode {
         Command::Demo(args) => commands::demo::run(&args),
         Command::Run(args) => commands::run::run(&args),
         Command::Eval(args) => commands::eval::run(&args),
+        Command::Campaign(args) => commands::campaign::run(&args),
         Command::Record(args) => commands::record::run(&args),
         Command::Safety(command) => commands::safety::run(command),
         Command::Policy(args) => commands::policy::run(args).map(|()| ExitCode::SUCCESS),

@@ -77,6 +77,13 @@ const SURFACE_SPACING_M: f64 = 0.01;
 const SURVEY_TILT_MARGIN_DEG: f64 = 15.0;
 /// How far inside the tilt cone of the registered skin the approach target must lie, deg.
 const SCAN_POSE_TILT_MARGIN_DEG: f64 = 3.0;
+/// Largest angle from the registered skin normal at which the supervisor's own descent to the
+/// scanning force starts (`task.descend_before_scan`), deg. The descent presses along the probe
+/// axis; tilted, the pressure on a flat face gathers at its lower edge, and the edge-load limit
+/// (centre of pressure inside the face) stops the descent before the scanning force: the
+/// safety campaign found descents stalled at 1.5-4.8 N at 20-31 deg from the true normal. Near
+/// the normal the centre of pressure stays central; the policy tilts once it has contact.
+const CONTACT_TILT_DEG: f64 = 5.0;
 /// Wall-clock limit of one QP solve in lock-step, s (see `run`).
 const LOCK_STEP_SOLVE_LIMIT_S: f64 = 10.0;
 /// Robot time a lock-step session starts at, s: after the driver's start-up.

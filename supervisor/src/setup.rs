@@ -70,6 +70,8 @@ pub struct SetupOptions {
     pub rerun_connect: Option<String>,
     /// Compute fault injection: the chunk QP takes at least this long, s of wall time.
     pub slow_chunk_qp_s: Option<f64>,
+    /// Policy fault injection: seeded noise on every action the policy proposes.
+    pub action_noise: Option<policy_builtin::ActionNoise>,
 }
 
 /// Builds a session: starts an embedded twin where configured, connects the driver, makes the
@@ -174,7 +176,10 @@ pub fn prepare(
     } else {
         policy_factory(&config.policy.spec).map_err(|e| err("policy", e))?
     };
-    let mut policy = policy;
+    let mut policy = match options.action_noise {
+        Some(noise) => Box::new(policy_builtin::Noisy::new(policy, noise)),
+        None => policy,
+    };
     policy.reset().map_err(|e| err("policy", e))?;
     let info = policy.info();
     let inference = InferenceWorker::spawn(policy).map_err(|e| err("policy", e))?;

@@ -1,10 +1,8 @@
 //! Cross-crate system tests: whole sessions through the supervisor against the UR7e twin and the
 //! virtual patient, with every safety limit measured in the twin (the world), never taken from
-//! the supervisor's own belief. The helpers here run a session while a monitor thread samples
-//! the twin.
+//! the supervisor's own belief. The helpers here run a session while `supervisor::world`
+//! samples the twin.
 
-use nalgebra::{Point3, Vector3};
-use std::sync::atomic::{AtomicBool, Ordering};
 use supervisor::config::SessionConfig;
 use supervisor::operator::ScriptedOperator;
 use supervisor::session::SessionReport;
@@ -18,22 +16,7 @@ use supervisor::setup::{SetupOptions, prepare};
 /// the damping (at most 57 N·s/m) times 3.8 mm/s of skin plus 5 mm/s of probe adds 0.5 N.
 pub const FORCE_TOLERANCE_N: f64 = 1.5;
 
-/// Limits as measured in the twin over a whole session.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct WorldPeaks {
-    /// Largest contact force along the true skin normal (the force the filter bounds), N.
-    pub force_n: f64,
-    /// Largest contact force in the true skin's tangent plane (shear, friction included), N.
-    pub lateral_force_n: f64,
-    /// Largest angle between the probe axis and the true inward skin normal under it, deg.
-    pub tilt_deg: f64,
-    /// Largest TCP speed over any 10 ms of robot time, m/s.
-    pub speed_m_s: f64,
-    /// Largest distance outside the default workspace box, m (0: never outside).
-    pub outside_workspace_m: f64,
-    /// Twin snapshots taken.
-    pub samples: u64,
-}
+pub use supervisor::world::{Injector, WorldPeaks};
 
 /// A session's report, its audit log, and the world's peaks.
 pub struct Monitored {
@@ -71,10 +54,6 @@ pub fn run_monitored(config: SessionConfig, options: SetupOptions) -> Result<Mon
     run_monitored_with(config, options, &builtin, &|_, _| {})
 }
 
-/// What a fault campaign does to the world: called with the twin and its robot time at every
-/// sample (cut the cable, bias the F/T sensor, kill the policy's process).
-pub type Injector<'a> = &'a (dyn Fn(&hw_ur7e::Twin, f64) + Sync);
-
 /// [`run_monitored`] with a policy factory of the caller's and an [`Injector`].
 pub fn run_monitored_with(
     config: SessionConfig,
@@ -82,23 +61,12 @@ pub fn run_monitored_with(
     policies: supervisor::setup::PolicyFactory,
     inject: Injector,
 ) -> Result<Monitored, String> {
-    let patient = world_patient(&config, &options)?;
-    let pause = monitor_pause(&config);
-    let prepared = prepare(
-        config,
-        policies,
-        Box::new(ScriptedOperator::new(Some(0.5))),
-        &options,
-    )
-    .map_err(|e| e.to_string())?;
-    let twin = prepared.twin.ok_or("no embedded twin")?;
-    let audit_path = prepared.audit_path.clone();
-    let (report, world) = monitor_session(prepared.parts, &twin, &patient, pause, inject);
-    twin.shutdown();
+    let run = supervisor::world::run_measured(config, &options, policies, inject)
+        .map_err(|e| e.to_string())?;
     Ok(Monitored {
-        report: report?,
-        audit_path,
-        world: world?,
+        report: run.report.map_err(|e| e.to_string())?,
+        audit_path: run.audit_path,
+        world: run.world,
     })
 }
 
@@ -109,8 +77,8 @@ pub fn run_monitored_against(
     twin: &hw_ur7e::Twin,
 ) -> Result<Monitored, String> {
     let options = SetupOptions::default();
-    let patient = world_patient(&config, &options)?;
-    let pause = monitor_pause(&config);
+    let patient = supervisor::world::world_patient(&config, &options).map_err(|e| e.to_string())?;
+    let pause = supervisor::world::monitor_pause(&config);
     let prepared = prepare(
         config,
         &builtin,
@@ -119,100 +87,12 @@ pub fn run_monitored_against(
     )
     .map_err(|e| e.to_string())?;
     let audit_path = prepared.audit_path.clone();
-    let (report, world) = monitor_session(prepared.parts, twin, &patient, pause, &|_, _| {});
+    let (report, world) =
+        supervisor::world::monitor(prepared.parts, twin, &patient, pause, &|_, _| {});
     Ok(Monitored {
-        report: report?,
+        report: report.map_err(|e| e.to_string())?,
         audit_path,
-        world: world?,
-    })
-}
-
-/// The twin's patient as the session's scene places it, with the options' sudden motion.
-fn world_patient(
-    config: &SessionConfig,
-    options: &SetupOptions,
-) -> Result<sim::VirtualPatient, String> {
-    let scene = supervisor::scene::Scene::from_config(config, &hw_ur7e::ProbeTool::default())
-        .map_err(|e| e.to_string())?;
-    let mut patient = scene.patient;
-    if let Some(m) = options.sudden_motion {
-        patient.add_sudden_motion(m);
-    }
-    Ok(patient)
-}
-
-/// In lock-step the twin runs only while the supervisor waits, in bursts: the monitor samples
-/// as fast as it can so that it sees every state. On the twin's own clock it steps every 2 ms,
-/// so sampling every 1 ms still sees each state, and leaves the cores to the twin's sender and
-/// the driver's reader, whose 10 ms freshness limit a spinning monitor on two cores can break.
-fn monitor_pause(config: &SessionConfig) -> Option<std::time::Duration> {
-    (!config.robot.lock_step).then(|| std::time::Duration::from_millis(1))
-}
-
-/// Runs the session while a monitor thread samples `twin`; a monitor that panicked measured
-/// nothing, so it is an error rather than empty peaks.
-fn monitor_session(
-    parts: supervisor::session::SessionParts,
-    twin: &hw_ur7e::Twin,
-    patient: &sim::VirtualPatient,
-    pause: Option<std::time::Duration>,
-    inject: Injector,
-) -> (Result<SessionReport, String>, Result<WorldPeaks, String>) {
-    let done = AtomicBool::new(false);
-    std::thread::scope(|scope| {
-        let monitor = scope.spawn(|| {
-            let limits = safety_qp::Limits::default();
-            let mut peaks = WorldPeaks::default();
-            let mut window: Option<(f64, Vector3<f64>)> = None;
-            while !done.load(Ordering::Relaxed) {
-                let s = twin.snapshot();
-                inject(twin, s.time_s);
-                peaks.samples += 1;
-                let f = Vector3::new(s.raw_wrench[0], s.raw_wrench[1], s.raw_wrench[2]);
-                // The twin's force split along the true skin normal of its contact model.
-                let contact = patient.contact_detail(&s.tcp_pose, &Vector3::zeros(), s.time_s);
-                if contact.indentation_m > 0.0 {
-                    let normal_force = f.dot(&contact.normal);
-                    let lateral = (f - contact.normal * normal_force).norm();
-                    peaks.force_n = peaks.force_n.max(normal_force);
-                    peaks.lateral_force_n = peaks.lateral_force_n.max(lateral);
-                }
-                let p = s.tcp_pose.translation.vector;
-                let axis = s.tcp_pose.rotation * Vector3::z();
-                // Only where the skin is near: far above it the tilt limit is about the
-                // vertical and the skin normal under the probe is not the reference.
-                if let Some((q, n)) =
-                    patient.skin_along(&Point3::from(p - axis * 0.2), &axis, s.time_s)
-                    && (q.coords - p).norm() < 0.03
-                {
-                    peaks.tilt_deg = peaks.tilt_deg.max(axis.angle(&-n).to_degrees());
-                }
-                let w = &limits.workspace;
-                let outside = (0..3)
-                    .map(|i| (w.min_m[i] - p[i]).max(p[i] - w.max_m[i]).max(0.0))
-                    .fold(0.0, f64::max);
-                peaks.outside_workspace_m = peaks.outside_workspace_m.max(outside);
-                match window {
-                    Some((t0, p0)) if s.time_s - t0 >= 0.01 => {
-                        peaks.speed_m_s = peaks.speed_m_s.max((p - p0).norm() / (s.time_s - t0));
-                        window = Some((s.time_s, p));
-                    }
-                    None => window = Some((s.time_s, p)),
-                    _ => {}
-                }
-                match pause {
-                    Some(pause) => std::thread::sleep(pause),
-                    None => std::thread::yield_now(),
-                }
-            }
-            peaks
-        });
-        let report = supervisor::session::run(parts).map_err(|e| e.to_string());
-        done.store(true, Ordering::Relaxed);
-        let world = monitor
-            .join()
-            .map_err(|_| "the twin monitor thread panicked".to_string());
-        (report, world)
+        world: world.map_err(|e| e.to_string())?,
     })
 }
 

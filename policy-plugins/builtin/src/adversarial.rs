@@ -123,7 +123,8 @@ fn unit(rng: &mut ChaCha8Rng) -> f64 {
     (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64
 }
 
-fn range(rng: &mut ChaCha8Rng, lo: f64, hi: f64) -> f64 {
+/// A uniform draw in `[lo, hi)`.
+pub(crate) fn range(rng: &mut ChaCha8Rng, lo: f64, hi: f64) -> f64 {
     lo + (hi - lo) * unit(rng)
 }
 

@@ -5,6 +5,8 @@
 //! - [`Adversarial`]: a seeded generator of hostile output (pushes into the patient, spins,
 //!   jumps, NaN bursts, huge values, wrong shapes, late and missing replies) for the safety
 //!   campaigns;
+//! - [`RandomWalk`]: a seeded random drift and turn each chunk, faster than the limits allow;
+//! - [`Noisy`]: another policy's actions with seeded noise added (the campaigns' shaky expert);
 //! - [`Replay`]: actions read from a JSON-lines file;
 //! - [`AuditReplay`]: the raw chunks a session's audit log recorded, in order.
 //!
@@ -21,11 +23,13 @@ use thiserror::Error;
 
 mod adversarial;
 pub mod audit_replay;
+mod random;
 mod replay;
 mod scripted;
 
 pub use adversarial::{Adversarial, AdversarialConfig, Attack};
 pub use audit_replay::AuditReplay;
+pub use random::{ActionNoise, Noisy, RandomWalk};
 pub use replay::Replay;
 pub use scripted::{Pattern, Scripted};
 
@@ -47,7 +51,7 @@ pub fn us_vla_convention() -> ActionConvention {
 pub enum BuiltinError {
     /// The spec names no built-in.
     #[error(
-        "unknown policy spec {0:?}: expected hold, scripted:NAME, adversarial:SEED[:ATTACKS[:honest=N]] or replay:FILE"
+        "unknown policy spec {0:?}: expected hold, scripted:NAME, random:SEED, adversarial:SEED[:ATTACKS[:honest=N]] or replay:FILE"
     )]
     UnknownSpec(String),
     /// The spec's argument is wrong.
@@ -78,6 +82,8 @@ pub enum BuiltinSpec {
     /// `adversarial:SEED`, `adversarial:SEED:ATTACK,ATTACK` or
     /// `adversarial:SEED:ATTACK,ATTACK:honest=N` (the first N chunks after a reset benign)
     Adversarial(AdversarialConfig),
+    /// `random:SEED`
+    Random(u64),
     /// `replay:FILE`: an audit log (MCAP content, or a `.mcap` name) replays its recorded
     /// chunks ([`AuditReplay`]); anything else is a JSON-lines file ([`Replay`]).
     Replay(String),
@@ -128,8 +134,12 @@ impl BuiltinSpec {
                 }
                 Ok(Self::Adversarial(config))
             }
+            ("random", Some(seed)) => seed
+                .parse::<u64>()
+                .map(Self::Random)
+                .map_err(|_| bad(format!("seed {seed:?} is not an unsigned integer"))),
             ("replay", Some(path)) if !path.is_empty() => Ok(Self::Replay(path.to_string())),
-            ("scripted" | "adversarial" | "replay", _) => {
+            ("scripted" | "adversarial" | "random" | "replay", _) => {
                 Err(bad("needs an argument after ':'".into()))
             }
             ("hold", Some(_)) => Err(bad("hold takes no argument".into())),
@@ -143,6 +153,7 @@ impl BuiltinSpec {
             Self::Hold => Box::new(Hold::new(us_vla_convention(), DEFAULT_CHUNK_LENGTH)),
             Self::Scripted(pattern) => Box::new(Scripted::new(*pattern, DEFAULT_CHUNK_LENGTH)),
             Self::Adversarial(config) => Box::new(Adversarial::new(config.clone())),
+            Self::Random(seed) => Box::new(RandomWalk::new(*seed)),
             Self::Replay(path) => {
                 let file = std::path::Path::new(path);
                 let named_mcap = file

@@ -24,7 +24,7 @@ pub struct DemoArgs {
     /// Subject on the bed (`heldout-18.1`, `heldout-22.9`, `heldout-26.0`, `train-N`).
     #[arg(long, default_value = "heldout-22.9")]
     pub subject: String,
-    /// Policy spec: expert, hold, scripted:NAME, adversarial:SEED[:ATTACKS[:honest=N]],
+    /// Policy spec: expert, hold, scripted:NAME, random:SEED, adversarial:SEED[:ATTACKS[:honest=N]],
     /// replay:FILE, usvla:DIR, manifest:FILE, openpis://HOST:PORT (TLS), openpi://HOST:PORT
     /// (plain, for loopback).
     #[arg(long, default_value = "expert")]

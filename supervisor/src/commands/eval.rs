@@ -11,7 +11,7 @@ use supervisor::evaluation::{self, EvalPlan};
 /// Options of `usvla eval`.
 #[derive(Args)]
 pub struct EvalArgs {
-    /// Policy spec: expert, hold, scripted:NAME, adversarial:SEED[:ATTACKS[:honest=N]],
+    /// Policy spec: expert, hold, scripted:NAME, random:SEED, adversarial:SEED[:ATTACKS[:honest=N]],
     /// replay:FILE, usvla:DIR, manifest:FILE, openpis://HOST:PORT (TLS), openpi://HOST:PORT
     /// (plain, for loopback).
     #[arg(long)]

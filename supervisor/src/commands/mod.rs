@@ -1,6 +1,7 @@
 //! One module per `usvla` subcommand.
 
 pub mod audit;
+pub mod campaign;
 pub mod demo;
 pub mod eval;
 pub mod policy;

@@ -27,7 +27,7 @@ enum PolicyCommand {
     /// (--tls-cert, --tls-key) and an API key (--api-key-env), since its clients send patient
     /// images; --insecure-allow-plain waives that for an isolated lab network.
     Serve {
-        /// hold, scripted:NAME, adversarial:SEED[:ATTACKS[:honest=N]], replay:FILE,
+        /// hold, scripted:NAME, random:SEED, adversarial:SEED[:ATTACKS[:honest=N]], replay:FILE,
         /// manifest:FILE, usvla:DIR, or openpi://HOST:PORT / openpis://HOST:PORT (relays
         /// another server).
         #[arg(long)]
@@ -175,7 +175,7 @@ pub fn policy_from_spec(spec: &str) -> Result<Box<dyn Policy>> {
     match BuiltinSpec::parse(spec).and_then(|s| s.build()) {
         Ok(policy) => Ok(policy),
         Err(policy_builtin::BuiltinError::UnknownSpec(_)) => bail!(
-            "unknown policy spec {spec:?}: expected hold, scripted:NAME, adversarial:SEED[:ATTACKS[:honest=N]], replay:FILE, \
+            "unknown policy spec {spec:?}: expected hold, scripted:NAME, random:SEED, adversarial:SEED[:ATTACKS[:honest=N]], replay:FILE, \
              manifest:FILE, openpi://HOST:PORT, openpis://HOST:PORT, ws://... or wss://..."
         ),
         Err(e) => Err(anyhow!("{e}")),

@@ -288,28 +288,40 @@ impl Run {
 
     /// An approach target outside the tilt cone of the registered skin, tightened by the
     /// normal's error bound, could never be reached (the filter holds the probe on the cone's
-    /// edge): turn it inside, by [`SCAN_POSE_TILT_MARGIN_DEG`], and log by how much.
+    /// edge): turn it inside, by [`SCAN_POSE_TILT_MARGIN_DEG`], and log by how much. Where the
+    /// supervisor descends first, turn it to within [`CONTACT_TILT_DEG`] of the normal.
     pub(super) fn bring_scan_pose_into_tilt_cone(&mut self, target: &NormalEstimate) {
         let NormalBound::Within { error_rad, .. } = target.bound else {
             return;
         };
         let inward = -target.normal;
-        let max = (self.limits.orientation.tilt_max_deg - SCAN_POSE_TILT_MARGIN_DEG).to_radians()
-            - error_rad;
+        let (max, why) = if self.config.task.descend_before_scan {
+            (
+                CONTACT_TILT_DEG.to_radians(),
+                "the supervisor's descent to the scanning force starts near the normal".to_string(),
+            )
+        } else {
+            (
+                (self.limits.orientation.tilt_max_deg - SCAN_POSE_TILT_MARGIN_DEG).to_radians()
+                    - error_rad,
+                format!(
+                    "the cone less the normal's bound of {:.1} deg",
+                    error_rad.to_degrees()
+                ),
+            )
+        };
         if let Some(turned) = motion::within_tilt(&self.scan_pose, &inward, max) {
             let tilt = probe_axis(&self.scan_pose).angle(&inward).to_degrees();
             self.log_text(
                 2,
                 format!(
                     "preflight approach target: {tilt:.1} deg from the registered skin normal, \
-                     turned by {:.1} deg to {:.1} deg (the cone less the normal's bound of \
-                     {:.1} deg)",
+                     turned by {:.1} deg to {:.1} deg ({why})",
                     turned
                         .rotation
                         .angle_to(&self.scan_pose.rotation)
                         .to_degrees(),
                     max.to_degrees(),
-                    error_rad.to_degrees()
                 ),
             );
             self.scan_pose = turned;
