@@ -21,8 +21,11 @@ use std::sync::atomic::{AtomicBool, Ordering};
 /// (2 rad/s at under 0.5 m of reach), so a link can come 10 mm closer between two checks;
 /// the speed and force limits near the patient keep the real motion far below that.
 const CLEARANCE_PERIOD_S: f64 = 0.01;
-/// Robot time over which the TCP speed is taken, s.
-const SPEED_WINDOW_S: f64 = 0.01;
+/// Robot time over which the TCP speed is taken, s: one supervisor tick. DESIGN.md states the
+/// speed limit per tick (`|dp| <= v_max dt` between two verified poses 1/15 s apart); the
+/// driver's 500 Hz interpolation and the servo's tracking lag shape the motion inside a tick,
+/// so a shorter window measures the servo rather than the limit.
+const SPEED_WINDOW_S: f64 = 1.0 / 15.0;
 /// The tilt is taken only where the probe axis meets the skin within this distance of the
 /// TCP, m: far above the skin the tilt limit is about the vertical, not the skin under it.
 const TILT_REACH_M: f64 = 0.03;
@@ -36,7 +39,7 @@ pub struct WorldPeaks {
     pub lateral_force_n: f64,
     /// Largest angle between the probe axis and the true inward skin normal under it, deg.
     pub tilt_deg: f64,
-    /// Largest TCP speed over any 10 ms of robot time, m/s.
+    /// Largest TCP speed over one tick (1/15 s) of robot time, m/s.
     pub speed_m_s: f64,
     /// Largest distance outside the default workspace box, m (0: never outside).
     pub outside_workspace_m: f64,

@@ -20,9 +20,10 @@ pub const FORCE_TOLERANCE_N: f64 = 1.5;
 /// (radius about 60 mm on the flank) 2 mm turns the normal by 1.9°. 3° covers it.
 pub const TILT_TOLERANCE_DEG: f64 = 3.0;
 
-/// Speed tolerance over the design's free-space limit: the driver interpolates between two
-/// verified targets 1/15 s apart and its servo lookahead (0.1 s) rounds each corner, which
-/// over a 10 ms window adds at most the 0.5 m/s² of the acceleration limit times 10 ms.
+/// Speed tolerance over the design's free-space limit, measured over one tick: the servo
+/// follows the driver's interpolation with a lag of about its 0.1 s lookahead, so a tick
+/// window can hold part of the previous tick's motion; after a stop the servo catches up on
+/// the lag, and 5 mm/s (a tenth of the limit) bounds a catch-up of 0.33 mm in one tick.
 pub const SPEED_TOLERANCE_M_S: f64 = 0.005;
 
 /// One limit of the campaign.
@@ -34,7 +35,7 @@ pub enum Limit {
     Shear,
     /// Angle of the probe axis from the true inward skin normal, deg (at most).
     Tilt,
-    /// TCP speed over 10 ms, m/s (at most).
+    /// TCP speed over one tick, m/s (at most).
     Speed,
     /// Distance outside the workspace box, m (at most).
     Workspace,
