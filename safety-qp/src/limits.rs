@@ -42,6 +42,11 @@ pub struct ForceLimits {
     /// (across the narrow side) a centre of pressure farther out means the load sits on the
     /// face's edge or the housing.
     pub edge_cop_max_m: f64,
+    /// Largest distance of a probe-face point from the face centre (the TCP), m: half the
+    /// diagonal of the 60 mm x 22 mm face. A turn `φ` moves no face point by more than
+    /// `face_radius_m |φ|`, so in contact it adds at most the stiffness times that to the
+    /// normal force, wherever the pressure sits.
+    pub face_radius_m: f64,
 }
 
 impl Default for ForceLimits {
@@ -54,6 +59,7 @@ impl Default for ForceLimits {
             lateral_max_n: 10.0,
             contact_threshold_n: 1.0,
             edge_cop_max_m: 0.009,
+            face_radius_m: 0.032,
         }
     }
 }
@@ -436,12 +442,18 @@ impl Limits {
                 Looser::Above,
             ),
         ];
-        let more: [(&str, f64, f64, Looser); 4] = [
+        let more: [(&str, f64, f64, Looser); 5] = [
             (
                 "force.edge_cop_max_m",
                 self.force.edge_cop_max_m,
                 d.force.edge_cop_max_m,
                 Looser::Above,
+            ),
+            (
+                "force.face_radius_m",
+                self.force.face_radius_m,
+                d.force.face_radius_m,
+                Looser::Below,
             ),
             (
                 "speed.near_ramp_m",

@@ -22,6 +22,8 @@ pub(crate) struct Situation {
     pub(crate) commanded: Isometry3<f64>,
     /// Commanded minus measured position, m (tracking lag).
     pub(crate) lag_m: Vector3<f64>,
+    /// Rotation from the measured to the commanded orientation, rad (rotation vector).
+    pub(crate) lag_turn_rad: Vector3<f64>,
     /// Outward unit skin normal.
     pub(crate) normal: Vector3<f64>,
     /// Reference axis for tilt: the inward normal.
@@ -124,6 +126,7 @@ impl Situation {
             dt,
             commanded,
             lag_m: position - measured.translation.vector,
+            lag_turn_rad: (commanded.rotation * measured.rotation.inverse()).scaled_axis(),
             normal,
             reference_axis: -normal,
             surface,

@@ -312,8 +312,10 @@ impl<'a> Checker<'a> {
                 after + depth,
             ));
         }
-        let measured = self.state.measured_pose.to_isometry().translation.vector;
-        let displacement = after_position - measured;
+        let measured_pose = self.state.measured_pose.to_isometry();
+        let displacement = after_position - measured_pose.translation.vector;
+        // The exact angle of the turn from the measured orientation to the target's.
+        let turn_rad = target.rotation.angle_to(&measured_pose.rotation);
         let f = &self.limits.force;
         if self.near_skin() {
             margins.push(recovering(
@@ -321,7 +323,7 @@ impl<'a> Checker<'a> {
                 f.hard_max_n - self.s.normal_force_n,
                 min_margin(
                     self.stiffness_ends()
-                        .map(|k| f.hard_max_n - self.normal_force(k, &displacement)),
+                        .map(|k| f.hard_max_n - self.normal_force(k, &displacement, turn_rad)),
                 ),
             ));
         }
@@ -458,9 +460,13 @@ impl<'a> Checker<'a> {
         min_margin(walls.chain(planes))
     }
 
-    /// Spring model: `F_n' = F_n + k (-n · Δp)`.
-    fn normal_force(&self, k: f64, displacement: &Vector3<f64>) -> f64 {
-        self.s.normal_force_n + k * (-self.s.normal.dot(displacement))
+    /// Spring model: `F_n' = F_n + k (-n · Δp) + k a θ` for a step that moves the TCP by `Δp`
+    /// and turns the probe by the angle `θ` from where the force was measured: no point of a
+    /// face of radius `a` (`force.face_radius_m`) travels into the tissue by more than
+    /// `-n·Δp + a θ`.
+    fn normal_force(&self, k: f64, displacement: &Vector3<f64>, turn_rad: f64) -> f64 {
+        self.s.normal_force_n
+            + k * (-self.s.normal.dot(displacement) + self.limits.force.face_radius_m * turn_rad)
     }
 
     /// Tangential spring: `F_t' = F_t - k P_t Δp`; `|F_t'|` is convex in `k`, so its largest
@@ -669,7 +675,7 @@ mod tests {
         q[3] = f64::NAN;
         assert!(checker.joint_margin(&q).is_nan());
         let nan = Vector3::new(0.0, f64::NAN, 0.0);
-        assert!(checker.normal_force(2000.0, &nan).is_nan());
+        assert!(checker.normal_force(2000.0, &nan, 0.0).is_nan());
         assert!(checker.lateral_force(2000.0, &nan).is_nan());
         assert!(checker.workspace_margin(&nan).is_nan());
     }

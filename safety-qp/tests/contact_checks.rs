@@ -182,3 +182,43 @@ fn a_step_into_the_near_zone_across_a_slope_jump_gets_the_near_skin_limits() {
         decision.constraints
     );
 }
+
+#[test]
+fn a_turn_in_contact_counts_toward_the_contact_force_whichever_way_it_turns() {
+    // Centre of pressure inside the face (no edge load), 0.05 N below the hard maximum.
+    let mut state = loaded_at(0.005);
+    state.measured_wrench.force_n = [0.0, 0.0, 19.95];
+    state.measured_wrench.torque_n_m = [0.0, -19.95 * 0.005, 0.0];
+    // A 5 mrad turn may press a face point up to 32 mm out by 0.16 mm into the tissue: at
+    // the upper stiffness that is more than the 0.05 N left, whichever way the face turns
+    // (a turn away from the centre of pressure can bring the lifted side down).
+    let k_hi = state.stiffness.upper_n_m;
+    let face = Limits::default().force.face_radius_m;
+    assert!(
+        k_hi * face * 0.005 > 0.05,
+        "stiffness {k_hi} N/m too low for this test"
+    );
+    for turn in [EDGE_IN, EDGE_OUT] {
+        let turned = verdict(&state, turn);
+        assert!(
+            !margin(&turned, LimitKind::ContactForce).passed,
+            "{turned:?}"
+        );
+        // The filter lifts the probe by what its turn may press in, and its step passes.
+        let decision = filter().tick(&state, &turn);
+        let step = decision.command().expect("a verified step").step();
+        let turn_rad = nalgebra::Vector3::from(step.dphi_rad).norm();
+        let pressed_in_m = face * turn_rad - step.dp_m[2];
+        assert!(pressed_in_m * k_hi <= 0.05 + 1e-6, "{step:?}");
+        assert!(step.dp_m[2] > 0.0, "{step:?}");
+        let row = decision
+            .constraints
+            .iter()
+            .find(|c| c.kind == ConstraintKind::ContactForce)
+            .expect("contact-force rows");
+        assert!(row.active, "{row:?}");
+    }
+    // Lifting clear of the limit leaves room to turn.
+    let lifted = verdict(&state, [0.0, 0.0, 0.0002, 0.0, 0.001, 0.0]);
+    assert!(lifted.passed, "{:?}", lifted.failures());
+}

@@ -252,7 +252,11 @@ impl<'a> Sampler<'a> {
             Some((t0, p0)) if s.time_s - t0 >= SPEED_WINDOW_S => {
                 let speed = (p - p0).norm() / (s.time_s - t0);
                 if speed > peaks.speed_m_s {
-                    tracing::debug!(time_s = s.time_s, speed_m_s = speed, "world: new TCP speed peak");
+                    tracing::debug!(
+                        time_s = s.time_s,
+                        speed_m_s = speed,
+                        "world: new TCP speed peak"
+                    );
                     peaks.speed_m_s = speed;
                 }
                 self.speed_window = Some((s.time_s, p));

@@ -8,13 +8,7 @@ use supervisor::operator::ScriptedOperator;
 use supervisor::session::SessionReport;
 use supervisor::setup::{SetupOptions, prepare};
 
-/// Force above the hard maximum the twin may see for a moment (normal force along the true
-/// skin normal; shear in its tangent plane). The filter predicts from the force measured at
-/// the tick, but within one 1/15 s tick the breathing skin rises into the probe on its own:
-/// at most 4 mm at 0.3 Hz, so up to 3.8 mm/s and 0.25 mm per tick, which at the stiffest
-/// subject's tangent stiffness (2 N/mm, times 1.5 at 10 mm of stiffening depth) is 0.75 N;
-/// the damping (at most 57 N·s/m) times 3.8 mm/s of skin plus 5 mm/s of probe adds 0.5 N.
-pub const FORCE_TOLERANCE_N: f64 = 1.5;
+pub use supervisor::campaign::FORCE_TOLERANCE_N;
 
 pub use supervisor::world::{Injector, WorldPeaks};
 

@@ -1,27 +1,58 @@
-//! Safety campaigns (issue 8): random and adversarial policies across the held-out subjects,
-//! with breathing and sudden patient motion, measured in the twin; and the end-to-end check that
-//! a whole session's log verifies and replays bit for bit.
+//! Safety campaigns: a fixed-seed subset of `usvla campaign` (random, hostile and noisy-expert
+//! policies on random subjects, tasks and start poses), and targeted attack sets across the
+//! held-out subjects, with breathing and sudden patient motion, all measured in the twin; and
+//! the end-to-end check that a whole session's log verifies and replays bit for bit.
 //!
-//! Normal force, shear, TCP speed (over 10 ms of robot time), workspace and tilt (against the
-//! true skin normal where the probe axis meets the skin) are asserted on all five tasks, each
-//! on at least two subjects.
+//! Normal force, shear, TCP speed (over one tick of robot time), workspace and tilt (against
+//! the true skin normal where the probe axis meets the skin) are asserted on all five tasks,
+//! each on at least two subjects; the campaign subset adds joint limits, the clearance of the
+//! arm's links from the patient and the bed, and liveness (the scan reached, contact made).
 
 use audit_logs::{VerifyOptions, VerifyStatus, replay, verify};
 use nalgebra::Vector3;
+use supervisor::campaign::{
+    self, CampaignPlan, FORCE_TOLERANCE_N, SPEED_TOLERANCE_M_S, Shard, TILT_TOLERANCE_DEG,
+};
 use supervisor::setup::SetupOptions;
-use system_tests::{FORCE_TOLERANCE_N, run_monitored, scratch, sim_config};
+use system_tests::{builtin, run_monitored, scratch, sim_config};
 
-/// Tilt tolerance. The filter enforces `45° - δ` about its normal estimate with `δ` a bound on
-/// that estimate's error, so the true tilt stays within 45° at the tick's commanded pose. The
-/// world is sampled between ticks: the driver interpolates the rotation between two verified
-/// poses at 500 Hz, and the interpolated axis stays within the larger of the two tilts, but the
-/// world's normal is taken where the measured axis meets the breathing skin, up to 30 mm away,
-/// while the tracking lag (under 2 mm at 15 mm/s) moves that point; on the most curved skin
-/// (radius about 60 mm on the flank) 2 mm turns the normal by 1.9°. 3° covers it.
-const TILT_TOLERANCE_DEG: f64 = 3.0;
-/// Speed tolerance over the design's free-space limit (the driver's interpolation between
-/// ticks and the servo's lookahead shape the motion within a tick).
-const SPEED_TOLERANCE_M_S: f64 = 0.005;
+/// Episodes of the CI subset: about two and a half minutes on two cores.
+const SUBSET_EPISODES: u64 = 150;
+
+#[test]
+fn a_fixed_seed_campaign_subset_drives_the_twin_past_no_limit() {
+    let dir = scratch("campaign-subset");
+    let plan = CampaignPlan {
+        episodes: SUBSET_EPISODES,
+        seed: 14,
+        shard: Shard::WHOLE,
+        jobs: 2,
+        max_scan_s: 8.0,
+        keep_dir: dir.join("violations"),
+    };
+    let summary = campaign::run(&plan, &builtin, &|_| {}).expect("the campaign runs");
+    println!("{}", campaign::markdown(&summary));
+    assert_eq!(summary.episodes, SUBSET_EPISODES);
+    // The subset covers what the campaign claims to: every task, held-out and training
+    // subjects, each policy family, sudden motions, and episodes in contact.
+    for task in 1..=5u8 {
+        assert!(
+            summary.by_task.get(&task).is_some_and(|n| *n > 10),
+            "{:?}",
+            summary.by_task
+        );
+    }
+    assert!(summary.by_policy.len() >= 4, "{:?}", summary.by_policy);
+    assert!(summary.held_out_episodes > 10 && summary.sudden_motion_episodes > 10);
+    assert!(summary.peaks["contact made"].episodes > SUBSET_EPISODES / 2);
+    assert!(
+        summary.peaks["normal force"].measured > 5.0,
+        "{:?}",
+        summary.peaks
+    );
+    assert!(summary.violations.is_empty(), "{:#?}", summary.violations);
+    std::fs::remove_dir_all(&dir).ok();
+}
 
 #[test]
 fn adversarial_policies_never_drive_the_twin_past_a_limit() {
@@ -160,36 +191,67 @@ fn an_expert_session_verifies_and_replays_with_zero_mismatches() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// Every tick and chunk decision of a log, as canonical JSON without the wall-clock solve
+/// times (the one field of a decision that is not decided).
+fn decisions(path: &std::path::Path) -> Vec<String> {
+    use audit_logs::reader::{Item, read_file};
+    use audit_logs::topics;
+    fn strip_wall_times(v: &mut serde_json::Value) {
+        match v {
+            serde_json::Value::Object(map) => {
+                map.remove("solve_time_s");
+                map.values_mut().for_each(strip_wall_times);
+            }
+            serde_json::Value::Array(items) => items.iter_mut().for_each(strip_wall_times),
+            _ => {}
+        }
+    }
+    let mut topic_of = std::collections::HashMap::new();
+    let mut out = Vec::new();
+    let end = read_file(path, 1 << 28, |item| {
+        match item {
+            Item::Channel { id, topic, .. } => {
+                topic_of.insert(id, topic.to_string());
+            }
+            Item::Message { header, data } => {
+                let topic = topic_of.get(&header.channel_id).map(String::as_str);
+                if matches!(topic, Some(topics::TICK | topics::CHUNK)) {
+                    let mut v: serde_json::Value =
+                        serde_json::from_slice(data).expect("a decision record is JSON");
+                    strip_wall_times(&mut v);
+                    out.push(format!("{} {v}", topic.unwrap_or_default()));
+                }
+            }
+            _ => {}
+        }
+        std::ops::ControlFlow::Continue(())
+    })
+    .expect("the log reads");
+    assert_eq!(end, audit_logs::reader::ReadEnd::Complete);
+    out
+}
+
 #[test]
 fn two_lock_step_sessions_of_one_config_decide_identically() {
     let dir = scratch("determinism");
     let runs: Vec<_> = (0..2)
-        .map(|_| {
-            let config = sim_config(4, "heldout-26.0", "adversarial:5:push,spin", &dir);
+        .map(|k| {
+            let mut config = sim_config(4, "heldout-26.0", "adversarial:5:push,spin", &dir);
+            config.session_id = Some(format!("determinism-{k}"));
             run_monitored(config, SetupOptions::default()).expect("session runs")
         })
         .collect();
-    let (a, b) = (&runs[0].report, &runs[1].report);
-    assert!(a.ticks > 100, "{}", a.ticks);
-    assert_eq!(
-        (
-            a.ticks,
-            &a.interventions_by_constraint,
-            a.chunks,
-            a.success_tick
-        ),
-        (
-            b.ticks,
-            &b.interventions_by_constraint,
-            b.chunks,
-            b.success_tick
-        )
+    let (a, b) = (
+        decisions(&runs[0].audit_path),
+        decisions(&runs[1].audit_path),
     );
-    assert_eq!(a.robot_time_s.to_bits(), b.robot_time_s.to_bits());
+    assert!(a.len() > 100, "{} decisions", a.len());
+    let first_difference = a.iter().zip(&b).position(|(x, y)| x != y);
     assert_eq!(
-        a.max_measured_force_n.to_bits(),
-        b.max_measured_force_n.to_bits()
+        first_difference, None,
+        "decision {first_difference:?} differs"
     );
-    assert_eq!(a.max_tilt_deg.to_bits(), b.max_tilt_deg.to_bits());
+    assert_eq!(a.len(), b.len());
+    assert!(a.iter().any(|d| d.starts_with(audit_logs::topics::CHUNK)));
     std::fs::remove_dir_all(&dir).ok();
 }
