@@ -7,9 +7,11 @@
 //! its own seed and the episode index, so shards of one campaign (`--shard K/N`) run disjoint
 //! episodes and merge into the campaign a single machine would have run.
 
+mod findings;
 mod judge;
 mod report;
 
+pub use findings::{Condition, Finding, Findings, FindingsError};
 pub use judge::{FORCE_TOLERANCE_N, Limit, SPEED_TOLERANCE_M_S, TILT_TOLERANCE_DEG, judge};
 pub use report::{CampaignSummary, MergeError, Peak, markdown, merge};
 
@@ -303,6 +305,8 @@ pub struct Violation {
     pub measured: f64,
     /// What the limit allows (at most, or at least for clearances and liveness).
     pub allowed: f64,
+    /// Whether the episode had a sudden patient motion.
+    pub sudden_motion: bool,
     /// The kept audit log.
     pub audit_log: Option<PathBuf>,
 }
@@ -413,6 +417,7 @@ pub fn run_episode(
             limit: limit.name().into(),
             measured,
             allowed,
+            sudden_motion: spec.sudden_motion.is_some(),
             audit_log: kept.clone(),
         })
         .collect();

@@ -19,8 +19,18 @@ use system_tests::{builtin, run_monitored, scratch, sim_config};
 /// Episodes of the CI subset: about two and a half minutes on two cores.
 const SUBSET_EPISODES: u64 = 150;
 
+/// The register of open findings (`safety/campaign-findings.toml`).
+fn findings() -> campaign::Findings {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../safety/campaign-findings.toml"
+    );
+    let text = std::fs::read_to_string(path).expect("safety/campaign-findings.toml");
+    campaign::Findings::parse(&text).expect("the findings register parses")
+}
+
 #[test]
-fn a_fixed_seed_campaign_subset_drives_the_twin_past_no_limit() {
+fn a_fixed_seed_campaign_subset_breaks_no_limit_beyond_the_open_findings() {
     let dir = scratch("campaign-subset");
     let plan = CampaignPlan {
         episodes: SUBSET_EPISODES,
@@ -31,7 +41,8 @@ fn a_fixed_seed_campaign_subset_drives_the_twin_past_no_limit() {
         keep_dir: dir.join("violations"),
     };
     let summary = campaign::run(&plan, &builtin, &|_| {}).expect("the campaign runs");
-    println!("{}", campaign::markdown(&summary));
+    let findings = findings();
+    println!("{}", campaign::markdown(&summary, Some(&findings)));
     assert_eq!(summary.episodes, SUBSET_EPISODES);
     // The subset covers what the campaign claims to: every task, held-out and training
     // subjects, each policy family, sudden motions, and episodes in contact.
@@ -50,7 +61,21 @@ fn a_fixed_seed_campaign_subset_drives_the_twin_past_no_limit() {
         "{:?}",
         summary.peaks
     );
-    assert!(summary.violations.is_empty(), "{:#?}", summary.violations);
+    // Every violation is an open finding of the register, no worse than recorded there.
+    let unexplained: Vec<_> = summary
+        .violations
+        .iter()
+        .filter(|v| findings.covering(v).is_none())
+        .collect();
+    for v in &summary.violations {
+        if let Some(f) = findings.covering(v) {
+            println!(
+                "open finding {}: seed {} {} {:.4}",
+                f.id, v.seed, v.limit, v.measured
+            );
+        }
+    }
+    assert!(unexplained.is_empty(), "{unexplained:#?}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

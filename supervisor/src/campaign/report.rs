@@ -220,8 +220,9 @@ pub fn merge(parts: &[(String, CampaignSummary)]) -> Result<CampaignSummary, Mer
     Ok(merged)
 }
 
-/// The Markdown report: the limits table, then the mix of episodes.
-pub fn markdown(s: &CampaignSummary) -> String {
+/// The Markdown report: the limits table, then the mix of episodes, then the violations with
+/// the open finding of `findings` that covers each (if given).
+pub fn markdown(s: &CampaignSummary, findings: Option<&super::Findings>) -> String {
     let mut out = format!(
         "# Safety campaign, seed {}\n\n{} episodes ({} of {} in the campaign; shards {}), {} violations, {:.0} s wall for {:.0} s of robot time.\n\n",
         s.campaign_seed,
@@ -270,10 +271,13 @@ pub fn markdown(s: &CampaignSummary) -> String {
         s.faulted_episodes
     ));
     if !s.violations.is_empty() {
-        out.push_str("\n## Violations\n\n| Seed | Task | Subject | Policy | Limit | Measured | Allowed |\n|---:|---:|---|---|---|---:|---:|\n");
+        out.push_str("\n## Violations\n\n| Seed | Task | Subject | Policy | Limit | Measured | Allowed | Open finding |\n|---:|---:|---|---|---|---:|---:|---|\n");
         for v in &s.violations {
+            let finding = findings
+                .and_then(|f| f.covering(v))
+                .map_or("none: new".to_string(), |f| f.id.clone());
             out.push_str(&format!(
-                "| {} | {} | {} | `{}` | {} | {:.4} | {:.4} |\n",
+                "| {} | {} | {} | `{}` | {} | {:.4} | {:.4} | {finding} |\n",
                 v.seed, v.task, v.subject, v.policy, v.limit, v.measured, v.allowed
             ));
         }
@@ -350,7 +354,7 @@ mod tests {
             Err(MergeError::Different("other".into()))
         );
         assert_eq!(merge(&[]), Err(MergeError::Empty));
-        let md = markdown(&merged);
+        let md = markdown(&merged, None);
         assert!(
             md.contains("| normal force |") && md.contains("4 episodes"),
             "{md}"

@@ -30,6 +30,10 @@ enum CampaignCommand {
         /// Merged JSON results; the Markdown report goes beside it (`.md`).
         #[arg(long)]
         out: PathBuf,
+        /// The register of open findings to mark the violations with
+        /// (`safety/campaign-findings.toml`).
+        #[arg(long)]
+        findings: Option<PathBuf>,
     },
 }
 
@@ -58,6 +62,10 @@ struct RunArgs {
     /// beside the results; with `--replay`, the log is always kept there).
     #[arg(long)]
     keep_dir: Option<PathBuf>,
+    /// The register of open findings to mark the violations with in the report
+    /// (`safety/campaign-findings.toml`); a violation counts whether a finding covers it or not.
+    #[arg(long)]
+    findings: Option<PathBuf>,
     /// Rerun the one episode of this seed (from a violation's `seed`), keep its log, print
     /// its result and exit 1 if it breaks a limit.
     #[arg(long, conflicts_with_all = ["episodes", "shard"])]
@@ -67,7 +75,11 @@ struct RunArgs {
 /// Runs `usvla campaign`.
 pub fn run(args: &CampaignArgs) -> anyhow::Result<ExitCode> {
     match &args.command {
-        Some(CampaignCommand::Merge { files, out }) => merge(files, out),
+        Some(CampaignCommand::Merge {
+            files,
+            out,
+            findings,
+        }) => merge(files, out, findings.as_deref()),
         None => match args.run.replay {
             Some(seed) => replay(&args.run, seed),
             None => run_campaign(&args.run),
@@ -92,6 +104,7 @@ fn check(args: &RunArgs) -> anyhow::Result<PathBuf> {
 
 fn run_campaign(args: &RunArgs) -> anyhow::Result<ExitCode> {
     let keep_dir = check(args)?;
+    let findings = load_findings(args.findings.as_deref())?;
     let plan = CampaignPlan {
         episodes: args.episodes,
         seed: args.seed,
@@ -133,7 +146,7 @@ fn run_campaign(args: &RunArgs) -> anyhow::Result<ExitCode> {
         .with_context(|| format!("cannot write {}", lines_path.display()))?;
     let mut summary = summary;
     summary.shard_wall_s = vec![summary.wall_s];
-    write_results(&summary, &args.out)?;
+    write_results(&summary, &args.out, findings.as_ref())?;
     println!("episodes {}", lines_path.display());
     Ok(exit_code(&summary))
 }
@@ -152,7 +165,18 @@ fn replay(args: &RunArgs, seed: u64) -> anyhow::Result<ExitCode> {
     })
 }
 
-fn merge(files: &[PathBuf], out: &Path) -> anyhow::Result<ExitCode> {
+/// The findings register at `path`, if one is named.
+fn load_findings(path: Option<&Path>) -> anyhow::Result<Option<campaign::Findings>> {
+    path.map(|p| {
+        let text =
+            std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?;
+        campaign::Findings::parse(&text).with_context(|| p.display().to_string())
+    })
+    .transpose()
+}
+
+fn merge(files: &[PathBuf], out: &Path, findings: Option<&Path>) -> anyhow::Result<ExitCode> {
+    let findings = load_findings(findings)?;
     let mut parts = Vec::with_capacity(files.len());
     for f in files {
         let text =
@@ -162,7 +186,7 @@ fn merge(files: &[PathBuf], out: &Path) -> anyhow::Result<ExitCode> {
         parts.push((f.display().to_string(), summary));
     }
     let merged = campaign::merge(&parts)?;
-    write_results(&merged, out)?;
+    write_results(&merged, out, findings.as_ref())?;
     Ok(exit_code(&merged))
 }
 
@@ -171,11 +195,15 @@ fn sibling(out: &Path, extension: &str) -> PathBuf {
     out.with_extension(extension)
 }
 
-fn write_results(summary: &CampaignSummary, out: &Path) -> anyhow::Result<()> {
+fn write_results(
+    summary: &CampaignSummary,
+    out: &Path,
+    findings: Option<&campaign::Findings>,
+) -> anyhow::Result<()> {
     std::fs::write(out, serde_json::to_string_pretty(summary)?)
         .with_context(|| format!("cannot write {}", out.display()))?;
     let md_path = sibling(out, "md");
-    let md = campaign::markdown(summary);
+    let md = campaign::markdown(summary, findings);
     std::fs::write(&md_path, &md).with_context(|| format!("cannot write {}", md_path.display()))?;
     println!("{md}");
     println!("results {}, report {}", out.display(), md_path.display());
