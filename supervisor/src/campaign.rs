@@ -246,8 +246,10 @@ impl EpisodeSpec {
 
     /// The session config and setup options of this episode, writing its log under `dir`.
     pub fn session(&self, dir: &Path) -> (SessionConfig, SetupOptions) {
-        let mut config = SessionConfig::default();
-        config.session_id = Some(format!("campaign-{}", self.seed));
+        let mut config = SessionConfig {
+            session_id: Some(format!("campaign-{}", self.seed)),
+            ..SessionConfig::default()
+        };
         config.task.task = self.task;
         config.task.start_pose = self.start_pose;
         config.task.max_scan_s = self.max_scan_s;

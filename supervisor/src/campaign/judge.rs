@@ -209,7 +209,8 @@ mod tests {
         spec.sudden_motion = None;
         let ok = clean(&spec);
         assert!(judge(&spec, &ok, &limits).is_empty());
-        let breaks: [(Limit, fn(&mut EpisodeResult)); 10] = [
+        type Break = fn(&mut EpisodeResult);
+        let breaks: [(Limit, Break); 10] = [
             (Limit::NormalForce, |r| r.world.force_n = 21.6),
             (Limit::Shear, |r| r.world.lateral_force_n = f64::NAN),
             (Limit::Tilt, |r| r.world.tilt_deg = 48.1),
