@@ -243,16 +243,6 @@ impl PathBuilder<'_> {
         })
     }
 
-    /// Turn of pose k from the commanded pose (mrad, first order): the reference's turn from
-    /// the start, `log(R_ref,k R0ᵀ)`, plus the pose's deviation `δ_k`; zero at k = 0.
-    fn rotation_total(&self, k: usize) -> Affine3 {
-        if k == 0 {
-            return [0, 1, 2].map(|_| Affine::default());
-        }
-        let turned = self.references[k - 1].from_start;
-        [0, 1, 2].map(|i| Affine::constant(turned[i] * MM).plus_term(col_delta(k, i), 1.0))
-    }
-
     /// Whether near-skin limits apply at step k ([`Situation::near_ahead`]), or at every step
     /// where the tick filter forces them.
     fn near_at(&self, k: usize) -> bool {
@@ -507,17 +497,18 @@ impl PathBuilder<'_> {
             return;
         }
         // Contact force with stiffness K ∈ {k_lo, k_hi}: predicted normal force at step k is
-        // F_k = F_meas + K (-n·(lag + x_k)) + K a |turn_k|, with `a` the face radius
-        // (`force.face_radius_m`) and `turn_k` the turn from the measured orientation: no face
-        // point travels further into the tissue than the translation plus `a |turn_k|`, so the
-        // force cannot grow by more, wherever the pressure sits (a turn about the centre of
-        // pressure can still bring a lifted side of the face down). With
-        // |turn_k| <= |φ_lag| + |Φ_k| (rotation angles obey the triangle inequality) and `Φ_k`
-        // the turn from the commanded orientation, the barrier's margin
-        // h_const = F_max - F_meas + K n·lag, c = K n·x (N per mm), h_0 = F_max - F_meas
-        // less `K a (|φ_lag| + |Φ_k|)` is the cone
-        // `((barrier row) / (K a) - |φ_lag|, Φ_k) ∈ SOC` (mrad). The barrier's
-        // `(1 - γ) K a |Φ_{k-1}|` is left out of the row, which only tightens it.
+        // F_k = F_meas + K (-n·(lag + x_k)), margin h = F_max - F_k (N), so
+        // h_const = F_max - F_meas + K n·lag, c = K n·x (N per mm), h_0 = F_max - F_meas.
+        //
+        // The step this tick executes (k = 1) also turns the probe: no point of a face of
+        // radius `a` (`force.face_radius_m`) travels into the tissue by more than the
+        // translation plus `a |turn|`, so a turn adds at most `K a |turn|` wherever the
+        // pressure sits (a turn about the centre of pressure can still bring a lifted side of
+        // the face down). From the measured orientation `|turn| <= |φ_lag| + |ψ_1|` (rotation
+        // angles obey the triangle inequality; `ψ_1` is the step's turn), so the row is the
+        // cone `((barrier row) / (K a) - |φ_lag|, ψ_1) ∈ SOC` (mrad). A chunk's later steps
+        // keep the translation-only row: the tick QP filters each of them again, with its own
+        // measured force and turn, when it comes.
         let lag_along_normal = n.dot(&s.lag_m);
         let face_m = l.force.face_radius_m;
         let lag_turn_mrad = s.lag_turn_rad.norm() * MM;
@@ -535,17 +526,19 @@ impl PathBuilder<'_> {
             };
             let change = |j: usize| dot(&(n * k_mm), &self.position(j));
             let (row, may_bind) = self.barrier(k, margin, &change, gamma);
-            // Always solved: a turn of the reference alone can use up the room.
-            let _ = may_bind;
-            let scale = 1.0 / (k_mm * face_m);
-            let mut rows = vec![
-                Affine::default()
-                    .plus(&row, scale)
-                    .plus_constant(-lag_turn_mrad)
-                    .row(),
-            ];
-            rows.extend(self.rotation_total(k).into_iter().map(Affine::row));
-            problem.cone(ConstraintKind::ContactForce, k - 1, true, rows);
+            if k == 1 {
+                let scale = 1.0 / (k_mm * face_m);
+                let mut rows = vec![
+                    Affine::default()
+                        .plus(&row, scale)
+                        .plus_constant(-lag_turn_mrad)
+                        .row(),
+                ];
+                rows.extend(self.rotation_step(1).into_iter().map(Affine::row));
+                problem.cone(ConstraintKind::ContactForce, 0, true, rows);
+            } else {
+                problem.linear(ConstraintKind::ContactForce, k - 1, may_bind, row.row());
+            }
         }
     }
 
