@@ -217,7 +217,9 @@ fn an_expert_session_verifies_and_replays_with_zero_mismatches() {
 }
 
 /// Every tick and chunk decision of a log, as canonical JSON without the wall-clock solve
-/// times (the one field of a decision that is not decided).
+/// times (the one field of a decision that is not decided) and without the record's place in
+/// the hash chain (`audit`: its sequence number counts the robot states logged before it,
+/// and the start-up before the lock-step clock takes over runs on the wall clock).
 fn decisions(path: &std::path::Path) -> Vec<String> {
     use audit_logs::reader::{Item, read_file};
     use audit_logs::topics;
@@ -243,6 +245,7 @@ fn decisions(path: &std::path::Path) -> Vec<String> {
                 if matches!(topic, Some(topics::TICK | topics::CHUNK)) {
                     let mut v: serde_json::Value =
                         serde_json::from_slice(data).expect("a decision record is JSON");
+                    v.as_object_mut().map(|record| record.remove("audit"));
                     strip_wall_times(&mut v);
                     out.push(format!("{} {v}", topic.unwrap_or_default()));
                 }

@@ -264,11 +264,19 @@ fn handshake(
                     options,
                     &endpoint.host,
                 )),
-                None if e.kind() == io::ErrorKind::UnexpectedEof => OpenError::Connect(format!(
-                    "{} closed the connection during the TLS handshake (a plain ws:// server, \
+                // A server that closes with the client's hello unread resets the connection
+                // instead of ending it: the same refusal.
+                None if matches!(
+                    e.kind(),
+                    io::ErrorKind::UnexpectedEof | io::ErrorKind::ConnectionReset
+                ) =>
+                {
+                    OpenError::Connect(format!(
+                        "{} closed the connection during the TLS handshake (a plain ws:// server, \
                      or one at its connection limit?)",
-                    endpoint.authority()
-                )),
+                        endpoint.authority()
+                    ))
+                }
                 None => {
                     OpenError::Connect(format!("TLS handshake with {}: {e}", endpoint.authority()))
                 }

@@ -74,12 +74,21 @@ impl Findings {
     }
 
     /// The finding that covers `violation` (same limit, its condition met, no worse than its
-    /// worst), if any.
+    /// worst: no larger for a maximum, no smaller for a minimum), if any.
     pub fn covering(&self, violation: &Violation) -> Option<&Finding> {
+        let maximum = super::Limit::ALL
+            .iter()
+            .find(|l| l.name() == violation.limit)
+            .is_none_or(|l| l.is_maximum());
         self.finding.iter().find(|f| {
+            let no_worse = if maximum {
+                violation.measured <= f.worst_measured
+            } else {
+                violation.measured >= f.worst_measured
+            };
             f.limit == violation.limit
                 && (f.when == Condition::Any || violation.sudden_motion)
-                && violation.measured <= f.worst_measured
+                && no_worse
         })
     }
 }
@@ -120,6 +129,13 @@ mod tests {
             worst_measured = 70.0
             hazard = "H01"
             summary = "s"
+            [[finding]]
+            id = "C4"
+            limit = "joint limits"
+            when = "any"
+            worst_measured = -0.01
+            hazard = "H06"
+            summary = "s"
             "#,
         )
         .unwrap();
@@ -144,6 +160,19 @@ mod tests {
             "C2"
         );
         assert!(findings.covering(&violation("tilt", 50.0, true)).is_none());
+        // For a minimum, worse is smaller.
+        assert_eq!(
+            findings
+                .covering(&violation("joint limits", -0.005, false))
+                .unwrap()
+                .id,
+            "C4"
+        );
+        assert!(
+            findings
+                .covering(&violation("joint limits", -0.02, false))
+                .is_none()
+        );
         for bad in [
             "[[finding]]\nid = \"X\"\nlimit = \"speeed\"\nwhen = \"any\"\nworst_measured = 1.0\nhazard = \"H\"\nsummary = \"\"",
             "[[finding]]\nid = \"X\"\nlimit = \"speed\"\nwhen = \"often\"\nworst_measured = 1.0\nhazard = \"H\"\nsummary = \"\"",
