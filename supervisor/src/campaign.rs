@@ -393,14 +393,11 @@ pub fn run_episode(
     let kept = match &audit_path {
         Some(path) if keep_always || !breaches.is_empty() => {
             let kept = keep_dir.join(format!("seed-{}.mcap", spec.seed));
-            if path == &kept {
-                Some(kept)
-            } else {
-                std::fs::rename(path, &kept)
-                    .or_else(|_| std::fs::copy(path, &kept).map(|_| ()))
-                    .ok()
-                    .map(|()| kept)
-            }
+            // Across file systems a rename fails: copy, then remove the scratch copy.
+            std::fs::rename(path, &kept)
+                .or_else(|_| std::fs::copy(path, &kept).and_then(|_| std::fs::remove_file(path)))
+                .ok()
+                .map(|()| kept)
         }
         _ => None,
     };
@@ -463,6 +460,7 @@ pub fn run(
     let _ = std::fs::remove_dir_all(&scratch);
     let mut summary = summary.into_inner().unwrap_or_else(|p| p.into_inner());
     summary.wall_s = started.elapsed().as_secs_f64();
+    summary.shard_wall_s = vec![summary.wall_s];
     summary.violations.sort_by_key(|v| v.seed);
     Ok(summary)
 }

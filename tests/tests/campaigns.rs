@@ -241,13 +241,16 @@ fn decisions(path: &std::path::Path) -> Vec<String> {
                 topic_of.insert(id, topic.to_string());
             }
             Item::Message { header, data } => {
-                let topic = topic_of.get(&header.channel_id).map(String::as_str);
-                if matches!(topic, Some(topics::TICK | topics::CHUNK)) {
+                if let Some(topic @ (topics::TICK | topics::CHUNK)) =
+                    topic_of.get(&header.channel_id).map(String::as_str)
+                {
                     let mut v: serde_json::Value =
                         serde_json::from_slice(data).expect("a decision record is JSON");
-                    v.as_object_mut().map(|record| record.remove("audit"));
+                    if let Some(record) = v.as_object_mut() {
+                        record.remove("audit");
+                    }
                     strip_wall_times(&mut v);
-                    out.push(format!("{} {v}", topic.unwrap_or_default()));
+                    out.push(format!("{topic} {v}"));
                 }
             }
             _ => {}

@@ -113,7 +113,7 @@ fn run_campaign(args: &RunArgs) -> anyhow::Result<ExitCode> {
         max_scan_s: args.max_scan_s,
         keep_dir,
     };
-    let lines_path = sibling(&args.out, "episodes.jsonl");
+    let lines_path = args.out.with_extension("episodes.jsonl");
     let lines = std::fs::File::create(&lines_path)
         .with_context(|| format!("cannot write {}", lines_path.display()))?;
     let lines = Mutex::new(std::io::BufWriter::new(lines));
@@ -144,8 +144,6 @@ fn run_campaign(args: &RunArgs) -> anyhow::Result<ExitCode> {
         .unwrap_or_else(|p| p.into_inner())
         .flush()
         .with_context(|| format!("cannot write {}", lines_path.display()))?;
-    let mut summary = summary;
-    summary.shard_wall_s = vec![summary.wall_s];
     write_results(&summary, &args.out, findings.as_ref())?;
     println!("episodes {}", lines_path.display());
     Ok(exit_code(&summary))
@@ -190,11 +188,6 @@ fn merge(files: &[PathBuf], out: &Path, findings: Option<&Path>) -> anyhow::Resu
     Ok(exit_code(&merged))
 }
 
-/// `FILE.json` → `FILE.<extension>`.
-fn sibling(out: &Path, extension: &str) -> PathBuf {
-    out.with_extension(extension)
-}
-
 fn write_results(
     summary: &CampaignSummary,
     out: &Path,
@@ -202,7 +195,7 @@ fn write_results(
 ) -> anyhow::Result<()> {
     std::fs::write(out, serde_json::to_string_pretty(summary)?)
         .with_context(|| format!("cannot write {}", out.display()))?;
-    let md_path = sibling(out, "md");
+    let md_path = out.with_extension("md");
     let md = campaign::markdown(summary, findings);
     std::fs::write(&md_path, &md).with_context(|| format!("cannot write {}", md_path.display()))?;
     println!("{md}");
