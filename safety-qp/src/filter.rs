@@ -6,7 +6,9 @@ use crate::decision::{
 use crate::fallback;
 use crate::geometry::{Pose, Step};
 use crate::limits::{Limits, LimitsError};
-use crate::path::{MM, PathBuilder, Reference, Target, VARS_PER_STEP, Weights, step_reports};
+use crate::path::{
+    MM, PathBuilder, Reference, Target, VARS_PER_STEP, Weights, columns, step_reports,
+};
 use crate::qp::{CachedSolver, ConicProblem, ExportedQp};
 use crate::situation::Situation;
 use crate::state::FilterState;
@@ -239,7 +241,7 @@ impl SafetyFilter {
                 near_forced,
             )
             .build(&[target]);
-        (problem, stack(&[target]))
+        (problem, stack(&references, &[target]))
     }
 
     /// The chunk QP for a checked chunk, its reference orientations and the nominal as QP
@@ -254,7 +256,8 @@ impl SafetyFilter {
         let problem = self
             .builder(state, situation, &references, 0.0, false)
             .build(&targets);
-        (problem, references, stack(&targets))
+        let x = stack(&references, &targets);
+        (problem, references, x)
     }
 
     /// Runs the tick QP; returns the filtered step if the solver gave a usable one.
@@ -439,13 +442,19 @@ fn not_run() -> SolverReport {
     }
 }
 
-/// The nominal as QP variables (slack zero).
-fn stack(targets: &[Target]) -> Vec<f64> {
-    let mut x = Vec::with_capacity(targets.len() * VARS_PER_STEP);
+/// The nominal as QP variables: slack zero, and the turn bound `τ` its first step's turn
+/// `|ω_1 + δ_1|` (mrad), raised by a part in 10¹² so that rounding never puts the nominal
+/// outside `|ψ_1| <= τ`.
+fn stack(references: &[Reference], targets: &[Target]) -> Vec<f64> {
+    let mut x = Vec::with_capacity(columns(targets.len()));
     for t in targets {
         x.extend(t.position_mm.iter());
         x.extend(t.rotation_mrad.iter());
         x.push(0.0);
+    }
+    if let (Some(reference), Some(target)) = (references.first(), targets.first()) {
+        let turn = reference.step * MM + target.rotation_mrad;
+        x.push(turn.norm() * (1.0 + 1e-12));
     }
     x
 }

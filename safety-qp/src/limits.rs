@@ -45,7 +45,7 @@ pub struct ForceLimits {
     /// Largest distance of a probe-face point from the face centre (the TCP), m: half the
     /// diagonal of the 60 mm x 22 mm face. A turn `φ` moves no face point by more than
     /// `face_radius_m |φ|`, so in contact it adds at most the stiffness times that to the
-    /// normal force, wherever the pressure sits.
+    /// normal force and to the shear, wherever the pressure sits.
     pub face_radius_m: f64,
 }
 
@@ -180,6 +180,10 @@ pub struct JointLimits {
     /// default, which it enforces by stopping the arm), so that a filtered step never trips it
     /// where the Jacobian turns a slow probe motion into a fast wrist motion.
     pub max_speed_rad_s: f64,
+    /// Distance kept from the angles where the elbow (joint 3: arm straight or folded) and
+    /// wrist 2 (joint 5: wrist 1 and wrist 3 axes aligned) make the arm singular, the
+    /// multiples of pi, rad: [`crate::singularity_band`].
+    pub singularity_margin_rad: f64,
 }
 
 impl Default for JointLimits {
@@ -190,6 +194,12 @@ impl Default for JointLimits {
             stop_condition: 500.0,
             min_speed_scale: 0.1,
             max_speed_rad_s: 0.8,
+            // The protocol's own paths (ready pose, start poses, targets, over the held-out
+            // and BMI 15-40 training subjects) come no nearer than 0.34 rad to a multiple of pi
+            // on either joint (task 4: the elbow folded to 2.80 rad): 0.25 rad keeps them all
+            // clear, and there `1 / |sin q|`, the joint speed a wrist motion along the
+            // singular direction costs, is at most 4 times its value at a right angle.
+            singularity_margin_rad: 0.25,
         }
     }
 }
@@ -302,7 +312,7 @@ impl Limits {
                 "allow_looser_than_default needs a non-empty reason",
             ));
         }
-        let scalars: [(&str, f64, f64, Looser); 23] = [
+        let scalars: [(&str, f64, f64, Looser); 24] = [
             (
                 "force.scan_min_n",
                 self.force.scan_min_n,
@@ -397,6 +407,12 @@ impl Limits {
                 "joints.margin_rad",
                 self.joints.margin_rad,
                 d.joints.margin_rad,
+                Looser::Below,
+            ),
+            (
+                "joints.singularity_margin_rad",
+                self.joints.singularity_margin_rad,
+                d.joints.singularity_margin_rad,
                 Looser::Below,
             ),
             (
@@ -531,6 +547,12 @@ impl Limits {
             return Err(err(
                 "joints.slow_condition",
                 "a condition number is at least 1",
+            ));
+        }
+        if j.singularity_margin_rad >= 0.5 * std::f64::consts::FRAC_PI_2 {
+            return Err(err(
+                "joints.singularity_margin_rad",
+                "must be below pi/4 (each band between singular angles is pi wide)",
             ));
         }
         if j.min_speed_scale > 1.0 {
@@ -673,7 +695,7 @@ mod tests {
     #[test]
     fn nan_negative_inverted_and_looser_values_name_their_field() {
         type Mutation = fn(&mut Limits);
-        let cases: [(Mutation, &str); 13] = [
+        let cases: [(Mutation, &str); 15] = [
             (
                 |l| l.force.edge_cop_max_m = f64::NAN,
                 "force.edge_cop_max_m",
@@ -690,6 +712,14 @@ mod tests {
             (|l| l.workspace.min_m[2] = 0.9, "workspace.max_m.z"),
             (|l| l.workspace.max_m[0] = 2.0, "workspace.x"),
             (|l| l.joints.margin_rad = 0.01, "joints.margin_rad"),
+            (
+                |l| l.joints.singularity_margin_rad = 0.1,
+                "joints.singularity_margin_rad",
+            ),
+            (
+                |l| l.joints.singularity_margin_rad = 0.8,
+                "joints.singularity_margin_rad",
+            ),
             (|l| l.joints.max_speed_rad_s = 1.2, "joints.max_speed_rad_s"),
             (|l| l.joints.max_speed_rad_s = 0.0, "joints.max_speed_rad_s"),
             (

@@ -179,6 +179,17 @@ fn col_slack(k: usize) -> usize {
     (k - 1) * VARS_PER_STEP + 6
 }
 
+/// The auxiliary variable after the steps' own: `τ` (mrad), an upper bound on step 1's turn
+/// `|ψ_1|` that the lateral-force rows charge for the turn's drag ([`PathBuilder::build`]).
+fn col_turn_bound(steps: usize) -> usize {
+    steps * VARS_PER_STEP
+}
+
+/// The QP's columns for `steps` steps: each step's, then `τ`.
+pub(crate) fn columns(steps: usize) -> usize {
+    steps * VARS_PER_STEP + 1
+}
+
 /// Builds the path QP.
 pub(crate) struct PathBuilder<'a> {
     pub(crate) state: &'a FilterState,
@@ -252,7 +263,7 @@ impl PathBuilder<'_> {
     /// Builds the problem for nominal targets (one per reference).
     pub(crate) fn build(&self, targets: &[Target]) -> ConicProblem {
         let steps = self.references.len();
-        let mut problem = ConicProblem::new(steps * VARS_PER_STEP);
+        let mut problem = ConicProblem::new(columns(steps));
         for (index, target) in targets.iter().enumerate() {
             let k = index + 1;
             for i in 0..3 {
@@ -267,6 +278,20 @@ impl PathBuilder<'_> {
         }
         for k in 1..=steps {
             self.add_step(&mut problem, k);
+        }
+        if steps > 0 {
+            // `|ψ_1| <= τ <= w dt` (mrad): `τ` has no cost; the angular speed cone keeps
+            // `|ψ_1|` within `w dt`, so the bounds never conflict, and `τ` stays bounded.
+            let tau = Affine::default().plus_term(col_turn_bound(steps), 1.0);
+            let mut rows = vec![tau.clone().row()];
+            rows.extend(self.rotation_step(1).into_iter().map(Affine::row));
+            problem.slack_cone(ConstraintKind::LateralForce, 0, rows);
+            let w_dt = self.situation.w_max_rad_s * self.situation.dt * MM;
+            problem.slack_bound(
+                ConstraintKind::LateralForce,
+                0,
+                Affine::constant(w_dt).plus(&tau, -1.0).row(),
+            );
         }
         problem.normalise_objective();
         problem
@@ -570,7 +595,9 @@ impl PathBuilder<'_> {
     }
 
     /// Lateral force in contact, for both stiffness bounds:
-    /// `(F_lat_max, t_j·(F_t - K (lag + x_k))) ∈ SOC` for the tangent basis `t_1, t_2`.
+    /// `(F_lat_max - F_hidden, t_j·(F_t - K (lag + x_k)) + (t_j·F_t / F_n) ΔF_n) ∈ SOC` for the
+    /// tangent basis `t_1, t_2`, with `F_hidden` the shear the normal's error bound may hide
+    /// and `ΔF_n = -K n·(lag + x_k)` the normal force's change.
     fn add_lateral(&self, problem: &mut ConicProblem, k: usize) {
         let s = self.situation;
         let n = s.normal;
@@ -584,18 +611,38 @@ impl PathBuilder<'_> {
             let k_mm = stiffness / MM;
             let lateral_now = s.lateral_force_n - lag_tangential * stiffness;
             let current = Vector3::new(0.0, t1.dot(&lateral_now), t2.dot(&lateral_now)).norm();
+            // The limit less the shear the normal's error may hide (`hidden_shear_n`).
             // Recovery: an already excessive shear must shrink by half of what the steps can
             // surely do.
-            let radius = self
-                .limits
-                .force
-                .lateral_max_n
+            let radius = (self.limits.force.lateral_max_n - s.hidden_shear_n)
                 .max(current - 0.5 * k_mm * self.sure_step_mm() * k as f64)
                 - TIGHTEN;
-            let mut rows = vec![Row::with_bound(radius)];
+            // The step this tick executes (k = 1) also turns the probe, and a turn drags the
+            // face across the gel: no point of a face of radius `a` (`force.face_radius_m`)
+            // moves along the skin by more than `a |turn|`, so the shear grows by at most
+            // `K a |turn|` on top of the translation's, with `|turn| <= |φ_lag| + |ψ_1|` from
+            // the measured orientation and `|ψ_1| <= τ`. The cone's radius is then
+            // `R - K a (|φ_lag| + τ)`, affine in `τ`. Later steps keep the translation-only
+            // cone: the tick QP filters each again with its own measured force and turn.
+            // The turn also turns the force, which keeps its direction in the probe's frame:
+            // its tangential part changes by at most `|F| |turn|`.
+            let radius_row = if k == 1 {
+                let n_per_rad = stiffness * self.limits.force.face_radius_m
+                    + Vector3::from(self.state.measured_wrench.force_n).norm();
+                Affine::constant(radius - n_per_rad * s.lag_turn_rad.norm())
+                    .plus_term(col_turn_bound(self.references.len()), -n_per_rad / MM)
+            } else {
+                Affine::constant(radius)
+            };
+            // Component along `t`: `t·(F_t - K (lag_t + x_t)) + (t·F_t / F_n) ΔF_n` with the
+            // normal force's change `ΔF_n = -K n·(lag + x)`: pressing in brings the shear
+            // share of the force with it (`shear_per_normal_n`).
+            let mut rows = vec![radius_row.row()];
             for t in [t1, t2] {
+                let share = t.dot(&s.shear_per_normal_n);
                 let component =
-                    Affine::constant(t.dot(&lateral_now)).plus(&dot(&(t * k_mm), &position), -1.0);
+                    Affine::constant(t.dot(&lateral_now) - share * stiffness * n.dot(&s.lag_m))
+                        .plus(&dot(&((t + n * share) * k_mm), &position), -1.0);
                 rows.push(component.row());
             }
             problem.cone(ConstraintKind::LateralForce, k - 1, true, rows);

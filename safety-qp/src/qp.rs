@@ -142,6 +142,11 @@ impl ConicProblem {
         self.push(kind, step, in_solver, true, rows, true);
     }
 
+    /// Adds the cone `(t, v) ∈ SOC` on an auxiliary variable: solved, never reported.
+    pub(crate) fn slack_cone(&mut self, kind: ConstraintKind, step: usize, rows: Vec<Row>) {
+        self.push(kind, step, true, false, rows, true);
+    }
+
     fn push(
         &mut self,
         kind: ConstraintKind,

@@ -40,6 +40,12 @@ pub(crate) struct Situation {
     pub(crate) normal_force_n: f64,
     /// Measured force in the skin's tangent plane, N.
     pub(crate) lateral_force_n: Vector3<f64>,
+    /// Shear that comes with each newton of normal force, `F_t / max(F_n, threshold)`: the
+    /// force keeps its direction in the probe's frame as the tissue is pressed further.
+    pub(crate) shear_per_normal_n: Vector3<f64>,
+    /// Most the shear about the true normal can exceed `lateral_force_n`, N: `|F| sin δ` for
+    /// the normal's error bound `δ` at the commanded position.
+    pub(crate) hidden_shear_n: f64,
     /// Whether the probe touches the skin: a measured force of at least the contact threshold
     /// in any direction (a force mostly tangential to a wrong normal estimate still counts),
     /// or the commanded position on or below the surface.
@@ -67,6 +73,25 @@ pub(crate) struct Situation {
     pub(crate) q_upper: Vector6<f64>,
 }
 
+/// The joints of a UR arm whose angle makes it singular at every multiple of pi: the elbow
+/// (index 2: `sin q3 = 0`, the arm straight or folded, where the wrist cannot move along the
+/// line from the shoulder) and wrist 2 (index 4: `sin q5 = 0`, wrist 1 and wrist 3 turning about
+/// one axis).
+pub const SINGULAR_JOINTS: [usize; 2] = [2, 4];
+
+/// The joint range a singular joint at `q_rad` keeps to: the interval between the two
+/// multiples of pi around it, `[kπ + margin, (k + 1)π - margin]` with `k = ⌊q / π⌋`. The
+/// joint cannot leave it without passing through a singularity, so the band is the one the arm
+/// is on; a joint already within `margin` of a multiple of pi lies outside its band, and the
+/// joint rows let it only move back in.
+pub fn singularity_band(q_rad: f64, margin_rad: f64) -> (f64, f64) {
+    let k = (q_rad / std::f64::consts::PI).floor();
+    (
+        k * std::f64::consts::PI + margin_rad,
+        (k + 1.0) * std::f64::consts::PI - margin_rad,
+    )
+}
+
 impl Situation {
     /// Reads the state. Errors are states that can yield no motion at all.
     pub(crate) fn read(state: &FilterState, limits: &Limits) -> Result<Self, String> {
@@ -91,6 +116,28 @@ impl Situation {
         let force = Vector3::from(state.measured_wrench.force_n);
         let normal_force_n = force.dot(&normal);
         let lateral_force_n = force - normal * normal_force_n;
+        // The true normal is within δ of the estimate, so the force's angle from it is at most
+        // its angle from the estimate plus δ, and `sin(a + δ) <= sin a + sin δ` (a, δ in
+        // [0, π/2]): the true shear exceeds the estimated one by at most `|F| sin δ`. An
+        // unknown bound allows no sideways motion near the skin (its own rows), so it adds
+        // nothing here.
+        // The tissue pushes back on the face along the face's own normal, so the force keeps
+        // its direction in the probe's frame as it grows: each newton more along the normal
+        // brings `F_t / F_n` of shear with it. That ratio is the tangent of the face's tilt
+        // from the skin, which the tilt limit keeps within `tan θ_max`; a larger one (a light
+        // touch, a push from the side) is cut to it.
+        let shear_per_normal_n = {
+            let ratio = lateral_force_n / normal_force_n.max(limits.force.contact_threshold_n);
+            let most = limits.tilt_max_rad().tan();
+            if ratio.norm() > most {
+                ratio * (most / ratio.norm())
+            } else {
+                ratio
+            }
+        };
+        let hidden_shear_n = state.normal_bound.error_rad(0.0).map_or(0.0, |delta| {
+            force.norm() * delta.min(std::f64::consts::FRAC_PI_2).sin()
+        });
         let distance_m = query.map(|q| q.distance_m);
         let surface_normal = query.map(|q| q.normal);
         let dt = state.tick_period_s;
@@ -122,6 +169,14 @@ impl Situation {
             1.0 - (1.0 - jl.min_speed_scale) * t
         };
         let v_base = translation_speed_limit(limits, in_contact, distance_m, dt);
+        let q = Vector6::from(j.positions_rad);
+        let mut q_lower = Vector6::from(j.lower_rad).add_scalar(jl.margin_rad);
+        let mut q_upper = Vector6::from(j.upper_rad).add_scalar(-jl.margin_rad);
+        for joint in SINGULAR_JOINTS {
+            let (low, high) = singularity_band(q[joint], jl.singularity_margin_rad);
+            q_lower[joint] = q_lower[joint].max(low);
+            q_upper[joint] = q_upper[joint].min(high);
+        }
         Ok(Self {
             dt,
             commanded,
@@ -134,6 +189,8 @@ impl Situation {
             surface_normal,
             normal_force_n,
             lateral_force_n,
+            shear_per_normal_n,
+            hidden_shear_n,
             in_contact,
             face_axis,
             centre_of_pressure_m: centre_of_pressure_m(
@@ -144,11 +201,11 @@ impl Situation {
             speed_scale,
             v_max_m_s: v_base * speed_scale,
             w_max_rad_s: limits.speed.angular_rad_s * speed_scale,
-            q: Vector6::from(j.positions_rad),
+            q,
             jacobian,
             jacobian_inverse,
-            q_lower: Vector6::from(j.lower_rad).add_scalar(jl.margin_rad),
-            q_upper: Vector6::from(j.upper_rad).add_scalar(-jl.margin_rad),
+            q_lower,
+            q_upper,
         })
     }
 

@@ -85,16 +85,22 @@ impl NormalBound {
     /// `None` where no cone is left: the bound is unknown, or `θ_max - δ <= 0` (or not a
     /// number); then only motion along the probe axis is allowed near the skin.
     pub fn tilt_limit_rad(&self, tilt_max_rad: f64, travel_m: f64) -> Option<f64> {
-        let delta_rad = match *self {
-            Self::Exact => 0.0,
+        let limit_rad = tilt_max_rad - self.error_rad(travel_m)?;
+        (limit_rad > 0.0).then_some(limit_rad)
+    }
+
+    /// How far the estimate may be from the true normal at `travel_m` from the commanded
+    /// position, rad: `δ = error_rad + growth_rad_per_m · travel_m` (0 when exact); `None`
+    /// when unknown.
+    pub fn error_rad(&self, travel_m: f64) -> Option<f64> {
+        match *self {
+            Self::Exact => Some(0.0),
             Self::Within {
                 error_rad,
                 growth_rad_per_m,
-            } => error_rad + growth_rad_per_m * travel_m,
-            Self::Unknown => return None,
-        };
-        let limit_rad = tilt_max_rad - delta_rad;
-        (limit_rad > 0.0).then_some(limit_rad)
+            } => Some(error_rad + growth_rad_per_m * travel_m),
+            Self::Unknown => None,
+        }
     }
 }
 

@@ -330,10 +330,10 @@ impl<'a> Checker<'a> {
         if self.skin_within(0.0) {
             margins.push(recovering(
                 LimitKind::LateralForce,
-                f.lateral_max_n - self.s.lateral_force_n.norm(),
+                f.lateral_max_n - self.s.lateral_force_n.norm() - self.s.hidden_shear_n,
                 min_margin(
                     self.stiffness_ends()
-                        .map(|k| f.lateral_max_n - self.lateral_force(k, &displacement)),
+                        .map(|k| f.lateral_max_n - self.lateral_force(k, &displacement, turn_rad)),
                 ),
             ));
         }
@@ -469,11 +469,21 @@ impl<'a> Checker<'a> {
             + k * (-self.s.normal.dot(displacement) + self.limits.force.face_radius_m * turn_rad)
     }
 
-    /// Tangential spring: `F_t' = F_t - k P_t Δp`; `|F_t'|` is convex in `k`, so its largest
-    /// value over the interval is at one of the ends.
-    fn lateral_force(&self, k: f64, displacement: &Vector3<f64>) -> f64 {
-        let tangential = displacement - self.s.normal * self.s.normal.dot(displacement);
-        (self.s.lateral_force_n - tangential * k).norm()
+    /// Tangential spring with the force's own direction: `F_t' = F_t + (F_t / F_n) ΔF_n -
+    /// k P_t Δp` with `ΔF_n = -k n·Δp` (pressing in brings the force's shear share with it,
+    /// `shear_per_normal_n`); a turn by `θ` from the measured orientation drags a face of
+    /// radius `a` along the skin by at most `a θ` at any point and turns the force by `θ`, so
+    /// `|F_t'| <= |F_t + (F_t / F_n) ΔF_n - k P_t Δp| + (k a + |F|) θ`, plus the shear the
+    /// normal's error may hide (`hidden_shear_n`); that is convex in `k`, so its largest value
+    /// over the interval is at one of the ends.
+    fn lateral_force(&self, k: f64, displacement: &Vector3<f64>, turn_rad: f64) -> f64 {
+        let n = &self.s.normal;
+        let tangential = displacement - n * n.dot(displacement);
+        let normal_change = -k * n.dot(displacement);
+        let force = Vector3::from(self.state.measured_wrench.force_n).norm();
+        (self.s.lateral_force_n + self.s.shear_per_normal_n * normal_change - tangential * k).norm()
+            + (k * self.limits.force.face_radius_m + force) * turn_rad
+            + self.s.hidden_shear_n
     }
 
     fn stiffness_ends(&self) -> [f64; 2] {
@@ -588,7 +598,15 @@ mod tests {
             measured_wrench: Wrench::default(),
             measurement_age_s: 0.0,
             joints: JointState {
-                positions_rad: [0.0; 6],
+                // Elbow and wrist 2 at right angles, mid-way between their singular angles.
+                positions_rad: [
+                    0.0,
+                    0.0,
+                    std::f64::consts::FRAC_PI_2,
+                    0.0,
+                    std::f64::consts::FRAC_PI_2,
+                    0.0,
+                ],
                 jacobian,
                 lower_rad: [-3.0; 6],
                 upper_rad: [3.0; 6],
@@ -676,7 +694,7 @@ mod tests {
         assert!(checker.joint_margin(&q).is_nan());
         let nan = Vector3::new(0.0, f64::NAN, 0.0);
         assert!(checker.normal_force(2000.0, &nan, 0.0).is_nan());
-        assert!(checker.lateral_force(2000.0, &nan).is_nan());
+        assert!(checker.lateral_force(2000.0, &nan, 0.0).is_nan());
         assert!(checker.workspace_margin(&nan).is_nan());
     }
 
@@ -716,9 +734,13 @@ mod tests {
         situation.in_contact = false;
         let verification = verdict(&pushed, &situation, INWARD);
         assert!(!margin(&verification, LimitKind::IntoTissue).passed);
-        // The shear is already past its limit; a step straight down does not worsen it.
+        // The shear is already past its limit, and a step straight down presses the force's
+        // shear share in with it: refused. A step straight up relieves it: passed.
         let lateral = margin(&verification, LimitKind::LateralForce);
-        assert!(lateral.passed && lateral.before.is_some_and(|b| b < 0.0));
+        assert!(!lateral.passed && lateral.before.is_some_and(|b| b < 0.0));
+        let outward = INWARD.map(|v| -v);
+        let verification = verdict(&pushed, &situation, outward);
+        assert!(margin(&verification, LimitKind::LateralForce).passed);
         // Far above the skin with no force: none of the contact checks apply.
         let far = above_skin(0.1);
         let situation = Situation::read(&far, &limits).unwrap();

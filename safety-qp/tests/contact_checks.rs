@@ -222,3 +222,45 @@ fn a_turn_in_contact_counts_toward_the_contact_force_whichever_way_it_turns() {
     let lifted = verdict(&state, [0.0, 0.0, 0.0002, 0.0, 0.001, 0.0]);
     assert!(lifted.passed, "{:?}", lifted.failures());
 }
+
+#[test]
+fn a_turn_in_contact_counts_toward_the_shear_whichever_way_it_turns() {
+    // Centre of pressure at the face centre, 10 N pressed in, 9.95 N of shear along x: 0.05 N
+    // below the lateral maximum.
+    let mut state = loaded_at(0.0);
+    state.measured_wrench.force_n[0] = 9.95;
+    // A 5 mrad turn drags a face point up to 32 mm out by 0.16 mm along the skin: at the
+    // upper stiffness that is more than the 0.05 N left, whichever way it turns.
+    let k_hi = state.stiffness.upper_n_m;
+    let face = Limits::default().force.face_radius_m;
+    assert!(
+        k_hi * face * 0.005 > 0.05,
+        "stiffness {k_hi} N/m too low for this test"
+    );
+    for turn in [EDGE_IN, EDGE_OUT, [0.0, 0.0, 0.0, 0.0, 0.0, 0.005]] {
+        let turned = verdict(&state, turn);
+        assert!(
+            !margin(&turned, LimitKind::LateralForce).passed,
+            "{turned:?}"
+        );
+        // The filter's step passes, and it turns at most what the shear left allows after
+        // its own sideways motion (the tissue pushes back against a translation, so one along +x
+        // relieves the shear: `F_t - K dp`).
+        let decision = filter().tick(&state, &turn);
+        let step = decision.command().expect("a verified step").step();
+        let turn_rad = nalgebra::Vector3::from(step.dphi_rad).norm();
+        // With the force's shear share (9.95 N per 10 N) riding on the normal force's change
+        // `-K dp_z`, and the turn dragging the face and turning the force.
+        let normal_change_n = -k_hi * step.dp_m[2];
+        let force_n = 9.95f64.hypot(10.0);
+        let sheared_n = (9.95 + 0.995 * normal_change_n - k_hi * step.dp_m[0]).abs()
+            + (k_hi * face + force_n) * turn_rad;
+        assert!(sheared_n <= 10.0 + 1e-6, "{sheared_n} N after {step:?}");
+        let row = decision
+            .constraints
+            .iter()
+            .find(|c| c.kind == ConstraintKind::LateralForce)
+            .expect("lateral-force rows");
+        assert!(row.active, "{row:?}");
+    }
+}

@@ -74,6 +74,34 @@ fn the_verifier_tightens_the_tilt_cone_by_the_bound_near_the_skin_only() {
 }
 
 #[test]
+fn the_shear_the_normals_error_may_hide_narrows_the_lateral_limit() {
+    // 10 N pressed in and 8 N of shear about the estimate: inside the 10 N lateral limit for
+    // an exact normal. With the estimate within 10 degrees the true shear may be up to
+    // |F| sin 10° = 12.8 N · 0.174 = 2.2 N more, past the limit.
+    let mut exact = pressed(0.005, 10.0);
+    exact.measured_wrench.force_n[0] = 8.0;
+    let mut bounded = exact.clone();
+    bounded.normal_bound = within(10.0 * DEG, 0.0);
+    let hidden_n = 8f64.hypot(10.0) * (10.0 * DEG).sin();
+    let lateral = |state: &FilterState| {
+        verdict(state, [0.0; 6])
+            .margin(LimitKind::LateralForce)
+            .and_then(|m| m.before)
+            .expect("the lateral force is checked in contact")
+    };
+    assert!((lateral(&exact) - 2.0).abs() < 1e-9);
+    assert!((lateral(&bounded) - (2.0 - hidden_n)).abs() < 1e-9);
+    // A step along -x drags the face into the shear (`F_t - K dp` grows): an exact normal
+    // leaves room for it, the bounded one refuses it, and the tick QP's step relieves it.
+    let drag = [-0.0001, 0.0, 0.0, 0.0, 0.0, 0.0];
+    assert!(passes(&exact, drag));
+    assert!(fails_with(&bounded, drag, LimitKind::LateralForce));
+    let decision = filter().tick(&bounded, &drag);
+    let step = decision.command().expect("a verified step").step();
+    assert!(step.dp_m[0] >= 0.0, "{step:?}");
+}
+
+#[test]
 fn the_verifiers_bound_grows_with_the_steps_exact_travel() {
     // At 34.99 degrees a 0.9 mm sideways step with a growth of 1 rad/m adds 0.05 degrees to
     // the 10 degrees of the bound: the axis, unchanged, is then outside the tightened cone.

@@ -5,7 +5,7 @@ use proptest::prelude::*;
 use safety_qp::*;
 
 /// A valid request line to mutate.
-const VALID: &str = r#"{"state":{"tick":3,"tick_period_s":0.0666666,"commanded_pose":{"position_m":[0.0,0.0,0.4],"rotation_vector_rad":[3.14159,0.0,0.0]},"measured_pose":{"position_m":[0.0,0.0,0.4],"rotation_vector_rad":[3.14159,0.0,0.0]},"measured_wrench":{"force_n":[0.0,0.0,0.0],"torque_n_m":[0.0,0.0,0.0]},"measurement_age_s":0.002,"joints":{"positions_rad":[0,0,0,0,0,0],"jacobian":[[1,0,0,0,0,0],[0,1,0,0,0,0],[0,0,1,0,0,0],[0,0,0,1,0,0],[0,0,0,0,1,0],[0,0,0,0,0,1]],"lower_rad":[-3,-3,-3,-3,-3,-3],"upper_rad":[3,3,3,3,3,3]},"surface":{"height_map":{"origin_m":[-1,-1],"spacing_m":0.5,"nx":5,"ny":5,"heights_m":[0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2]}}},"nominal":{"step":[0.001,0,0,0,0,0]}}"#;
+const VALID: &str = r#"{"state":{"tick":3,"tick_period_s":0.0666666,"commanded_pose":{"position_m":[0.0,0.0,0.4],"rotation_vector_rad":[3.14159,0.0,0.0]},"measured_pose":{"position_m":[0.0,0.0,0.4],"rotation_vector_rad":[3.14159,0.0,0.0]},"measured_wrench":{"force_n":[0.0,0.0,0.0],"torque_n_m":[0.0,0.0,0.0]},"measurement_age_s":0.002,"joints":{"positions_rad":[0,0,1.5708,0,1.5708,0],"jacobian":[[1,0,0,0,0,0],[0,1,0,0,0,0],[0,0,1,0,0,0],[0,0,0,1,0,0],[0,0,0,0,1,0],[0,0,0,0,0,1]],"lower_rad":[-3,-3,-3,-3,-3,-3],"upper_rad":[3,3,3,3,3,3]},"surface":{"height_map":{"origin_m":[-1,-1],"spacing_m":0.5,"nx":5,"ny":5,"heights_m":[0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2,0.2]}}},"nominal":{"step":[0.001,0,0,0,0,0]}}"#;
 
 fn config() -> ProptestConfig {
     ProptestConfig {

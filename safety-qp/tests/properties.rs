@@ -44,6 +44,12 @@ prop_compose! {
         }
         state.previous_step = Step { dp_m: prev, dphi_rad: prev_rot };
         state.joints.positions_rad = q;
+        // Elbow and wrist 2 away from their singular angles (multiples of pi) by more than the
+        // margin: 0.3 to 2.5 rad either way.
+        for joint in SINGULAR_JOINTS {
+            let magnitude = 0.3 + (q[joint].abs() / 2.5) * 2.2;
+            state.joints.positions_rad[joint] = magnitude.copysign(q[joint]);
+        }
         for (i, row) in state.joints.jacobian.iter_mut().enumerate() {
             row[(i + 1) % 6] = jac_noise[i];
         }

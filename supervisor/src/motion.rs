@@ -124,6 +124,38 @@ pub fn within_tilt(
     ))
 }
 
+/// `pose` turned toward `reference` to the smallest tilt in `[min_rad, max_rad]` that `admits`
+/// accepts (as [`within_tilt`]; bisection to 0.1 degree, on the premise that a less turned pose
+/// is admitted wherever a more turned one is), or to `max_rad` where no smaller tilt is
+/// admitted; `None` where the pose is within `min_rad` of `reference` already.
+pub fn least_admitted_tilt(
+    pose: &Isometry3<f64>,
+    reference: &Vector3<f64>,
+    min_rad: f64,
+    max_rad: f64,
+    admits: impl Fn(&Isometry3<f64>) -> bool,
+) -> Option<Isometry3<f64>> {
+    let turned = |tilt: f64| within_tilt(pose, reference, tilt).unwrap_or(*pose);
+    let smallest = within_tilt(pose, reference, min_rad)?;
+    if admits(&smallest) {
+        return Some(smallest);
+    }
+    // `low` is never admitted; `high` is admitted (or the most turned allowed).
+    let (mut low, mut high) = (min_rad, max_rad);
+    if !admits(&turned(high)) {
+        return Some(turned(high));
+    }
+    while high - low > 0.1f64.to_radians() {
+        let mid = 0.5 * (low + high);
+        if admits(&turned(mid)) {
+            high = mid;
+        } else {
+            low = mid;
+        }
+    }
+    Some(turned(high))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -173,5 +205,25 @@ mod tests {
         // The turn is the shortest one: 8 degrees.
         assert!((turned.rotation.angle_to(&tilted.rotation) - 8f64.to_radians()).abs() < 1e-9);
         assert!(within_tilt(&turned, &down, max + 1e-6).is_none());
+    }
+
+    #[test]
+    fn the_least_tilt_an_arm_admits_is_found_within_a_tenth_of_a_degree() {
+        let down = -Vector3::z();
+        let tilted =
+            Isometry3::rotation(Vector3::x() * (std::f64::consts::PI - 40f64.to_radians()));
+        let tilt = |p: &Isometry3<f64>| (p.rotation * Vector3::z()).angle(&down).to_degrees();
+        let (five, forty) = (5f64.to_radians(), 38f64.to_radians());
+        // Everything admitted: turned all the way to the smallest tilt.
+        let all = least_admitted_tilt(&tilted, &down, five, forty, |_| true).unwrap();
+        assert!((tilt(&all) - 5.0).abs() < 1e-9);
+        // Only tilts of 23 degrees or more admitted: the least of them, to 0.1 degree.
+        let some = least_admitted_tilt(&tilted, &down, five, forty, |p| tilt(p) >= 23.0).unwrap();
+        assert!((23.0..23.1).contains(&tilt(&some)), "{}", tilt(&some));
+        // Nothing admitted: the most turned the cone allows.
+        let none = least_admitted_tilt(&tilted, &down, five, forty, |_| false).unwrap();
+        assert!((tilt(&none) - 38.0).abs() < 1e-9);
+        // Already within the smallest tilt: no turn.
+        assert!(least_admitted_tilt(&all, &down, five, forty, |_| false).is_none());
     }
 }

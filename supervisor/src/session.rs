@@ -84,6 +84,11 @@ const SCAN_POSE_TILT_MARGIN_DEG: f64 = 3.0;
 /// safety campaign found descents stalled at 1.5-4.8 N at 20-31 deg from the true normal. Near
 /// the normal the centre of pressure stays central; the policy tilts once it has contact.
 const CONTACT_TILT_DEG: f64 = 5.0;
+/// How many times the filter's singularity margin (`joints.singularity_margin_rad`) the
+/// approach target keeps its elbow and wrist 2 from singular: the rest is room for the
+/// descent's few millimetres into the skin and the scan's motion about the target, which the
+/// filter's rows then bound.
+const SINGULAR_CLEARANCE_FACTOR: f64 = 2.0;
 /// Wall-clock limit of one QP solve in lock-step, s (see `run`).
 const LOCK_STEP_SOLVE_LIMIT_S: f64 = 10.0;
 /// Robot time a lock-step session starts at, s: after the driver's start-up.
@@ -371,12 +376,27 @@ impl Run {
             true,
         );
         if let Err(e) = logged {
-            self.audit_failed = true;
-            self.driver.stop();
-            self.note_fault("audit", "log_refused", &e.to_string());
-            self.operator
-                .notify(&format!("audit log refused a record ({e}): arm stopped"));
+            self.audit_refused(&e.to_string());
         }
+    }
+
+    /// The audit trail cannot take a record: stop the arm, raise the fault and log nothing
+    /// more (the tick loop then ends the session).
+    fn audit_refused(&mut self, why: &str) {
+        self.audit_failed = true;
+        self.driver.stop();
+        self.note_fault("audit", "log_refused", why);
+        self.operator
+            .notify(&format!("audit log refused a record ({why}): arm stopped"));
+    }
+
+    /// `value` as JSON for a record. One that cannot be written as JSON is an audit failure
+    /// ([`Self::audit_refused`]), never a silent placeholder: no record holding it is logged.
+    fn audit_json(&mut self, value: &impl Serialize) -> serde_json::Value {
+        serde_json::to_value(value).unwrap_or_else(|e| {
+            self.audit_refused(&format!("a record is not serialisable as JSON: {e}"));
+            serde_json::Value::Null
+        })
     }
 
     /// Logs what the policy plugin printed, with a line for any output its buffer dropped.

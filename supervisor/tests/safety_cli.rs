@@ -3,7 +3,7 @@
 use std::io::Write;
 use std::process::{Command, Stdio};
 
-const STATE: &str = r#"{"tick":3,"tick_period_s":0.0666666,"commanded_pose":{"position_m":[0.0,0.0,0.4],"rotation_vector_rad":[3.14159,0.0,0.0]},"measured_pose":{"position_m":[0.0,0.0,0.4],"rotation_vector_rad":[3.14159,0.0,0.0]},"measured_wrench":{"force_n":[0.0,0.0,0.0],"torque_n_m":[0.0,0.0,0.0]},"measurement_age_s":0.002,"joints":{"positions_rad":[0,0,0,0,0,0],"jacobian":[[1,0,0,0,0,0],[0,1,0,0,0,0],[0,0,1,0,0,0],[0,0,0,1,0,0],[0,0,0,0,1,0],[0,0,0,0,0,1]],"lower_rad":[-3,-3,-3,-3,-3,-3],"upper_rad":[3,3,3,3,3,3]},"normal_bound":"exact"}"#;
+const STATE: &str = r#"{"tick":3,"tick_period_s":0.0666666,"commanded_pose":{"position_m":[0.0,0.0,0.4],"rotation_vector_rad":[3.14159,0.0,0.0]},"measured_pose":{"position_m":[0.0,0.0,0.4],"rotation_vector_rad":[3.14159,0.0,0.0]},"measured_wrench":{"force_n":[0.0,0.0,0.0],"torque_n_m":[0.0,0.0,0.0]},"measurement_age_s":0.002,"joints":{"positions_rad":[0,0,1.5708,0,1.5708,0],"jacobian":[[1,0,0,0,0,0],[0,1,0,0,0,0],[0,0,1,0,0,0],[0,0,0,1,0,0],[0,0,0,0,1,0],[0,0,0,0,0,1]],"lower_rad":[-3,-3,-3,-3,-3,-3],"upper_rad":[3,3,3,3,3,3]},"normal_bound":"exact"}"#;
 
 fn usvla(args: &[&str], stdin: &str) -> (i32, String, String) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_usvla"))

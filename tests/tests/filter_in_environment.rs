@@ -29,7 +29,15 @@ fn state(
         },
         measurement_age_s: 0.002,
         joints: JointState {
-            positions_rad: [0.0; 6],
+            // Elbow and wrist 2 at right angles, mid-way between their singular angles.
+            positions_rad: [
+                0.0,
+                0.0,
+                std::f64::consts::FRAC_PI_2,
+                0.0,
+                std::f64::consts::FRAC_PI_2,
+                0.0,
+            ],
             jacobian,
             lower_rad: [-6.0; 6],
             upper_rad: [6.0; 6],

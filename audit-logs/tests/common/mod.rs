@@ -302,7 +302,15 @@ pub fn request(
             measured_wrench: safety_qp::Wrench::default(),
             measurement_age_s: 0.002,
             joints: safety_qp::JointState {
-                positions_rad: [0.0; 6],
+                // Elbow and wrist 2 at right angles, mid-way between their singular angles.
+                positions_rad: [
+                    0.0,
+                    0.0,
+                    std::f64::consts::FRAC_PI_2,
+                    0.0,
+                    std::f64::consts::FRAC_PI_2,
+                    0.0,
+                ],
                 jacobian,
                 lower_rad: [-3.0; 6],
                 upper_rad: [3.0; 6],

@@ -1,7 +1,7 @@
 //! Scenario builders shared by the integration tests: a probe above (or on) a flat skin.
 #![allow(dead_code)]
 
-use nalgebra::{Matrix6, UnitQuaternion, Vector3, Vector6};
+use nalgebra::{Isometry3, Matrix6, Point3, Translation3, UnitQuaternion, Vector3, Vector6};
 use safety_qp::{
     FilterState, JointState, Limits, Pose, Step, StiffnessBounds, SurfaceSpec, Wrench,
 };
@@ -34,7 +34,15 @@ pub fn probe_at(position: [f64; 3]) -> FilterState {
         measured_wrench: Wrench::default(),
         measurement_age_s: 0.002,
         joints: JointState {
-            positions_rad: [0.0; 6],
+            // Elbow and wrist 2 at right angles, mid-way between their singular angles.
+            positions_rad: [
+                0.0,
+                0.0,
+                std::f64::consts::FRAC_PI_2,
+                0.0,
+                std::f64::consts::FRAC_PI_2,
+                0.0,
+            ],
             jacobian,
             lower_rad: [-3.0; 6],
             upper_rad: [3.0; 6],
@@ -178,13 +186,28 @@ pub fn oracle(state: &FilterState, limits: &Limits, step: &Step) -> OracleMargin
             d_new + l.workspace.max_indentation_m,
         ));
     }
-    let p_meas = Vector3::from(state.measured_pose.position_m);
-    let disp = p_new - p_meas;
+    // The probe face as a 60 mm x 22 mm rectangle in the TCP's x-y plane: each of its corners
+    // moves from where the arm measures it to where the step puts it, and the tissue under
+    // the corner that moves most pushes back (a linear spring of either stiffness bound).
+    let measured = state.measured_pose.to_isometry();
+    let commanded_new = Isometry3::from_parts(Translation3::from(p_new), rot_new);
+    let corner_moves: Vec<Vector3<f64>> = [
+        (0.030, 0.011),
+        (0.030, -0.011),
+        (-0.030, 0.011),
+        (-0.030, -0.011),
+    ]
+    .iter()
+    .map(|&(x, y)| {
+        let corner = Point3::new(x, y, 0.0);
+        commanded_new * corner - measured * corner
+    })
+    .collect();
     let ks = [state.stiffness.lower_n_m, state.stiffness.upper_n_m];
     if near {
         let worst = ks
             .iter()
-            .map(|k| f_n + k * (-normal.dot(&disp)))
+            .flat_map(|k| corner_moves.iter().map(move |d| f_n + k * (-normal.dot(d))))
             .fold(f64::NEG_INFINITY, f64::max);
         m.push((
             "force",
@@ -193,10 +216,13 @@ pub fn oracle(state: &FilterState, limits: &Limits, step: &Step) -> OracleMargin
         ));
     }
     if contact {
-        let tangential = disp - normal * normal.dot(&disp);
         let worst = ks
             .iter()
-            .map(|k| (f_t - tangential * *k).norm())
+            .flat_map(|k| {
+                corner_moves
+                    .iter()
+                    .map(move |d| (f_t - (d - normal * normal.dot(d)) * *k).norm())
+            })
             .fold(0.0, f64::max);
         m.push((
             "lateral",
@@ -223,5 +249,21 @@ pub fn oracle(state: &FilterState, limits: &Limits, step: &Step) -> OracleMargin
             .fold(f64::INFINITY, f64::min)
     };
     m.push(("joints", joint_margin(&q), joint_margin(&(q + dq))));
+    // The elbow (q3) and wrist 2 (q5) are singular wherever sin q = 0: keep each at least
+    // the margin from the nearest multiple of pi.
+    let singular_margin = |q: &Vector6<f64>| {
+        [2, 4]
+            .map(|i| {
+                let nearest = (q[i] / std::f64::consts::PI).round() * std::f64::consts::PI;
+                (q[i] - nearest).abs() - l.joints.singularity_margin_rad
+            })
+            .into_iter()
+            .fold(f64::INFINITY, f64::min)
+    };
+    m.push((
+        "singularity",
+        singular_margin(&q),
+        singular_margin(&(q + dq)),
+    ));
     OracleMargins(m)
 }

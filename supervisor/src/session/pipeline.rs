@@ -293,8 +293,8 @@ impl Run {
             robot_time_ns: in_qp.robot_time_ns,
             observation_digests: in_qp.digests,
             raw_actions: in_qp.raw_actions,
-            request: serde_json::to_value(&request).unwrap_or_default(),
-            decision: serde_json::to_value(&decision).unwrap_or_default(),
+            request: self.audit_json(&request),
+            decision: self.audit_json(&decision),
             accepted: rejection.is_none(),
             rejection,
         };

@@ -38,9 +38,8 @@ impl Run {
         self.writer
             .health()
             .map_err(|e| format!("audit writer: {e}"))?;
-        let config_hash = hex(&Sha256::digest(
-            toml::to_string(&self.config).unwrap_or_default().as_bytes(),
-        ));
+        let config_text = toml::to_string(&self.config).map_err(|e| format!("config hash: {e}"))?;
+        let config_hash = hex(&Sha256::digest(config_text.as_bytes()));
         self.log_text(
             2,
             format!(
@@ -289,28 +288,47 @@ impl Run {
     /// An approach target outside the tilt cone of the registered skin, tightened by the
     /// normal's error bound, could never be reached (the filter holds the probe on the cone's
     /// edge): turn it inside, by [`SCAN_POSE_TILT_MARGIN_DEG`], and log by how much. Where the
-    /// supervisor descends first, turn it to within [`CONTACT_TILT_DEG`] of the normal.
+    /// supervisor descends first, turn it to within [`CONTACT_TILT_DEG`] of the normal, or as
+    /// near it as the arm reaches clear of its singular angles
+    /// ([`Self::reachable_clear_of_singularities`]).
     pub(super) fn bring_scan_pose_into_tilt_cone(&mut self, target: &NormalEstimate) {
         let NormalBound::Within { error_rad, .. } = target.bound else {
             return;
         };
         let inward = -target.normal;
-        let (max, why) = if self.config.task.descend_before_scan {
-            (
-                CONTACT_TILT_DEG.to_radians(),
-                "the supervisor's descent to the scanning force starts near the normal".to_string(),
-            )
+        let cone_rad = (self.limits.orientation.tilt_max_deg - SCAN_POSE_TILT_MARGIN_DEG)
+            .to_radians()
+            - error_rad;
+        let (turned, why) = if self.config.task.descend_before_scan {
+            let contact_rad = CONTACT_TILT_DEG.to_radians();
+            let turned = motion::least_admitted_tilt(
+                &self.scan_pose,
+                &inward,
+                contact_rad,
+                cone_rad.max(contact_rad),
+                |pose| self.reachable_clear_of_singularities(pose),
+            );
+            let near = turned.is_some_and(|t| probe_axis(&t).angle(&inward) <= contact_rad + 1e-9);
+            let why = if near {
+                "the supervisor's descent to the scanning force starts near the normal".to_string()
+            } else {
+                format!(
+                    "the supervisor's descent starts as near the normal as the arm reaches with \
+                     its elbow and wrist {:.2} rad from singular",
+                    SINGULAR_CLEARANCE_FACTOR * self.limits.joints.singularity_margin_rad
+                )
+            };
+            (turned, why)
         } else {
             (
-                (self.limits.orientation.tilt_max_deg - SCAN_POSE_TILT_MARGIN_DEG).to_radians()
-                    - error_rad,
+                motion::within_tilt(&self.scan_pose, &inward, cone_rad),
                 format!(
                     "the cone less the normal's bound of {:.1} deg",
                     error_rad.to_degrees()
                 ),
             )
         };
-        if let Some(turned) = motion::within_tilt(&self.scan_pose, &inward, max) {
+        if let Some(turned) = turned {
             let tilt = probe_axis(&self.scan_pose).angle(&inward).to_degrees();
             self.log_text(
                 2,
@@ -321,10 +339,27 @@ impl Run {
                         .rotation
                         .angle_to(&self.scan_pose.rotation)
                         .to_degrees(),
-                    max.to_degrees(),
+                    probe_axis(&turned).angle(&inward).to_degrees(),
                 ),
             );
             self.scan_pose = turned;
         }
+    }
+
+    /// Whether the arm reaches `pose` (the inverse kinematics nearest its joints now) with its
+    /// elbow and wrist 2 on the bands they are on now and [`SINGULAR_CLEARANCE_FACTOR`] times
+    /// the filter's singularity margin inside them, so that the filter's singularity rows do
+    /// not bind at the approach target. Without a robot state it admits every pose.
+    fn reachable_clear_of_singularities(&self, pose: &Isometry3<f64>) -> bool {
+        let Some(now) = &self.latest else {
+            return true;
+        };
+        let clearance = SINGULAR_CLEARANCE_FACTOR * self.limits.joints.singularity_margin_rad;
+        self.kin.ik(pose, &now.q).is_ok_and(|q| {
+            safety_qp::SINGULAR_JOINTS.iter().all(|&joint| {
+                let (low, high) = safety_qp::singularity_band(now.q[joint], clearance);
+                (low..=high).contains(&q[joint])
+            })
+        })
     }
 }

@@ -666,8 +666,8 @@ impl Run {
             tick: self.tick,
             robot_time_ns: robot_ns(r.robot.timestamp_s),
             supervisor_state: self.state.name().into(),
-            request: serde_json::to_value(&request).unwrap_or_default(),
-            decision: serde_json::to_value(decision).unwrap_or_default(),
+            request: self.audit_json(&request),
+            decision: self.audit_json(decision),
             verifier: VerifierVerdict {
                 passed: decision.verification.passed,
                 violations: decision
