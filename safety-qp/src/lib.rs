@@ -49,7 +49,7 @@ pub use request::{
     FilterRequest, FilterResponse, Nominal, ReplayMismatch, process_line, replay, replay_view,
     schemas,
 };
-pub use situation::{SINGULAR_JOINTS, singularity_band};
+pub use situation::{MID_BAND_JOINTS_RAD, SINGULAR_JOINTS, singularity_band};
 pub use state::{FilterState, JointState, NormalBound, StiffnessBounds, Wrench};
 pub use stiffness::{StiffnessConfig, StiffnessError, StiffnessEstimator};
 pub use surface::{BodySurface, HEIGHT_MAP_EDGE_BLEND_M, SurfaceError, SurfaceQuery, SurfaceSpec};

@@ -79,6 +79,18 @@ pub(crate) struct Situation {
 /// one axis).
 pub const SINGULAR_JOINTS: [usize; 2] = [2, 4];
 
+/// Joint positions with the elbow and wrist 2 at right angles, the middle of their singularity
+/// bands, and every other joint at zero: a test rig's configuration (one whose Jacobian is the
+/// identity) that no singularity row binds.
+pub const MID_BAND_JOINTS_RAD: [f64; 6] = [
+    0.0,
+    0.0,
+    std::f64::consts::FRAC_PI_2,
+    0.0,
+    std::f64::consts::FRAC_PI_2,
+    0.0,
+];
+
 /// The joint range a singular joint at `q_rad` keeps to: the interval between the two
 /// multiples of pi around it, `[kπ + margin, (k + 1)π - margin]` with `k = ⌊q / π⌋`. The
 /// joint cannot leave it without passing through a singularity, so the band is the one the arm

@@ -358,29 +358,20 @@ fn the_verifier_rejects_a_hand_built_violation_of_every_limit() {
         [0.003, 0.0, 0.0, 0.0, 0.0, 0.0],
         LimitKind::JointSpeed,
     );
-    let mut at_joint_limit = high.clone();
-    at_joint_limit.joints.positions_rad[1] = 2.9495;
-    rejects(
-        &at_joint_limit,
-        [0.0, 0.001, 0.0, 0.0, 0.0, 0.0],
-        LimitKind::Joints,
-    );
-    // The elbow 0.2505 rad from straight and wrist 2 as far from its singular angle, each
-    // turned toward it (the Jacobian is the identity: joint i moves with twist component i).
-    let mut elbow_nearly_straight = high.clone();
-    elbow_nearly_straight.joints.positions_rad[2] = 0.2505;
-    rejects(
-        &elbow_nearly_straight,
-        [0.0, 0.0, -0.001, 0.0, 0.0, 0.0],
-        LimitKind::Joints,
-    );
-    let mut wrist_nearly_aligned = high.clone();
-    wrist_nearly_aligned.joints.positions_rad[4] = -std::f64::consts::PI + 0.2505;
-    rejects(
-        &wrist_nearly_aligned,
-        [0.0, 0.0, 0.0, 0.0, -0.001, 0.0],
-        LimitKind::Joints,
-    );
+    // A joint at its limit margin, the elbow 0.2505 rad from straight and wrist 2 as far from
+    // its singular angle, each turned toward the limit (the Jacobian is the identity: joint i
+    // moves with twist component i).
+    for (joint, at_rad, toward_rad) in [
+        (1, 2.9495, 0.001),
+        (2, 0.2505, -0.001),
+        (4, -std::f64::consts::PI + 0.2505, -0.001),
+    ] {
+        let mut state = high.clone();
+        state.joints.positions_rad[joint] = at_rad;
+        let mut step = [0.0; 6];
+        step[joint] = toward_rad;
+        rejects(&state, step, LimitKind::Joints);
+    }
 }
 
 #[test]

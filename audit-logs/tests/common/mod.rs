@@ -302,15 +302,7 @@ pub fn request(
             measured_wrench: safety_qp::Wrench::default(),
             measurement_age_s: 0.002,
             joints: safety_qp::JointState {
-                // Elbow and wrist 2 at right angles, mid-way between their singular angles.
-                positions_rad: [
-                    0.0,
-                    0.0,
-                    std::f64::consts::FRAC_PI_2,
-                    0.0,
-                    std::f64::consts::FRAC_PI_2,
-                    0.0,
-                ],
+                positions_rad: safety_qp::MID_BAND_JOINTS_RAD,
                 jacobian,
                 lower_rad: [-3.0; 6],
                 upper_rad: [3.0; 6],
