@@ -13,6 +13,14 @@ use faer::prelude::*;
 use nalgebra::Vector3;
 use safety_qp::SurfaceSpec;
 
+/// Depth points closer than this to an arm link are the arm's, m.
+pub const ARM_MASK_MARGIN_M: f64 = 0.03;
+/// Radius of the probe body masked out of the depth image, m.
+pub const PROBE_MASK_RADIUS_M: f64 = 0.04;
+/// Depth points are gathered and fitted over the scan region scaled by this (so that a part
+/// hidden by the arm is interpolated from its surroundings).
+pub const FIT_REGION_SCALE: f64 = 2.0;
+
 /// Total degree of the fitted polynomial.
 pub const DEGREE: usize = 4;
 /// Robust re-fitting passes after the first fit.

@@ -17,7 +17,9 @@ use crate::live_view::{self, LiveView, LiveViewReport};
 use crate::motion::{self, StepLimits};
 use crate::offload::Offload;
 use crate::operator::{Operator, OperatorCommand, StatusView};
-use crate::registration::{ArmMask, Region, skin_points};
+use crate::registration::{
+    ARM_MASK_MARGIN_M, ArmMask, FIT_REGION_SCALE, PROBE_MASK_RADIUS_M, Region, skin_points,
+};
 use crate::robot_ns;
 use crate::sensors::{DepthView, Frames, GroundTruth, SensorError, Sensors};
 use crate::state::SupervisorState;
@@ -63,13 +65,6 @@ const SCRIPTED_STATE_LIMIT_S: f64 = 40.0;
 const MAX_SAFE_STOPS: u64 = 2;
 /// Consecutive refused chunks that make a fault.
 const MAX_REFUSED_CHUNKS: u32 = 3;
-/// Depth points closer than this to an arm link are the arm's, m.
-const ARM_MASK_MARGIN_M: f64 = 0.03;
-/// Radius of the probe body masked out of the depth image, m.
-const PROBE_MASK_RADIUS_M: f64 = 0.04;
-/// Depth points are gathered and fitted over the scan region scaled by this (so that a part
-/// hidden by the arm is interpolated from its surroundings).
-const FIT_REGION_SCALE: f64 = 2.0;
 /// Height-map spacing of the registered surface handed to the filter, m.
 const SURFACE_SPACING_M: f64 = 0.01;
 /// How far inside the tilt cone the survey's viewpoints lie, deg: room for the normal's bound,

@@ -2,7 +2,9 @@
 //! patient's true skin.
 
 use supervisor::config::SessionConfig;
-use supervisor::registration::{ArmMask, RegisteredSurface};
+use supervisor::registration::{
+    ARM_MASK_MARGIN_M, ArmMask, FIT_REGION_SCALE, PROBE_MASK_RADIUS_M, RegisteredSurface,
+};
 use supervisor::scene::Scene;
 use supervisor::sensors::{GroundTruth, Sensors, SimSensors};
 
@@ -18,9 +20,16 @@ fn the_registered_surface_matches_the_true_skin_within_millimetres() {
             .unwrap();
         let kin = hw_ur7e::Ur7e::with_probe(&hw_ur7e::ProbeTool::default());
         let geometry = hw_ur7e::geometry::ArmGeometry::shipped().unwrap();
-        let mask = ArmMask::new(&kin, &geometry, scene.ready_q_rad, 0.03, 0.04);
+        let mask = ArmMask::new(
+            &kin,
+            &geometry,
+            scene.ready_q_rad,
+            ARM_MASK_MARGIN_M,
+            PROBE_MASK_RADIUS_M,
+        );
         let surface =
-            RegisteredSurface::fit(&depth, scene.region.scaled(2.0), Some(&mask)).unwrap();
+            RegisteredSurface::fit(&depth, scene.region.scaled(FIT_REGION_SCALE), Some(&mask))
+                .unwrap();
         let truth = GroundTruth::new(scene.patient.clone(), scene.task.clone());
         let (rms, max) = surface.error_against(&scene.region, |x, y| truth.skin_height(x, y, 0.0));
         println!(
@@ -34,13 +43,25 @@ fn the_registered_surface_matches_the_true_skin_within_millimetres() {
         );
         // Where the camera saw the skin, the fit must be within millimetres; elsewhere in the
         // region it is interpolated (reported, not asserted).
-        let (rms_seen, _) = surface.error_against(&scene.region, |x, y| {
+        let (rms_seen, max_seen) = surface.error_against(&scene.region, |x, y| {
             surface
                 .is_covered(x, y)
                 .then(|| truth.skin_height(x, y, 0.0))
                 .flatten()
         });
-        assert!(rms_seen < 0.003, "task {task}: rms where seen {rms_seen}");
+        println!(
+            "task {task}: where seen rms {:.2} mm max {:.2} mm",
+            rms_seen * 1e3,
+            max_seen * 1e3
+        );
+        // The skin model's normal bounds take a height where points support it to be no
+        // further off than one depth point's noise (`survey.depth_noise_m`): a fitted height
+        // beyond it would break the premise of every bound.
+        let noise_m = SessionConfig::default().survey.depth_noise_m;
+        assert!(
+            max_seen <= noise_m,
+            "task {task}: largest error where seen {max_seen} m, above the {noise_m} m noise"
+        );
         assert!(rms < 0.01, "task {task}: rms over the region {rms}");
     }
 }
