@@ -123,8 +123,8 @@ impl SinceMotion {
 }
 
 /// The run had a fault that `expected` accepts, went on to `done` (safe stop, acknowledgement,
-/// retract), and its log verifies: chain, signatures and completeness, every decision up to
-/// the fault and after it.
+/// retract), its log verifies (chain, signatures and completeness, every decision up to the
+/// fault and after it) and shows the documented response ([`assert_documented_response`]).
 pub fn assert_faulted_then_done(run: &Monitored, expected: impl Fn(&str) -> bool) {
     let faults = codes(run);
     assert!(faults.iter().any(|c| expected(c)), "{faults:?}");
@@ -132,4 +132,86 @@ pub fn assert_faulted_then_done(run: &Monitored, expected: impl Fn(&str) -> bool
     let v = audit_logs::verify(&run.audit_path, &audit_logs::VerifyOptions::default())
         .expect("the audit log opens");
     assert_eq!(v.status, audit_logs::VerifyStatus::Verified, "{v:?}");
+    assert_documented_response(&run.audit_path);
+}
+
+/// Time for a stopped arm to come to rest, s: `stopj` brakes every joint at
+/// [`hw_ur7e::contract::STOP_DECEL_RAD_S2`] from at most the driver's joint speed limit, and the
+/// servo settles within a further 0.1 s (its lookahead). A force reflex's back-off moves on
+/// for `back_off_m / back_off_speed_m_s` first.
+fn settle_s(fault_code: &str) -> f64 {
+    let driver = hw_ur7e::DriverConfig::default();
+    let braking = driver.max_joint_speed_rad_s / hw_ur7e::contract::STOP_DECEL_RAD_S2 + 0.1;
+    if fault_code == "force_reflex" {
+        braking + driver.back_off_m / driver.back_off_speed_m_s
+    } else {
+        braking
+    }
+}
+
+/// The documented response to a fault, read from the audit log: at the first fault the
+/// supervisor enters `fault` and then `safe_stop` at once; from the moment the arm has had time
+/// to brake (and back off after a force reflex) until the operator's acknowledgement, no joint
+/// moves faster than 1 mrad/s; the acknowledgement is followed by `retract` (or, after
+/// repeated safe stops, by `done`: the operator takes over).
+pub fn assert_documented_response(path: &std::path::Path) {
+    use audit_logs::decode::{StoredRecord, read_records};
+    use audit_logs::writer::Entry;
+    let mut first_fault: Option<audit_logs::FaultRecord> = None;
+    let mut transitions = Vec::new();
+    let mut states = Vec::new();
+    read_records(
+        path,
+        1 << 28,
+        |visit| {
+            match visit.record {
+                Ok(StoredRecord::Entry(Entry::Fault(f))) if first_fault.is_none() => {
+                    first_fault = Some(f)
+                }
+                Ok(StoredRecord::Entry(Entry::State(t))) => transitions.push(t),
+                Ok(StoredRecord::Entry(Entry::Robot(r))) => {
+                    states.push((r.robot_time_ns, r.qd_rad_s))
+                }
+                _ => {}
+            }
+            std::ops::ControlFlow::Continue(())
+        },
+        |_| std::ops::ControlFlow::Continue(()),
+    )
+    .expect("the audit log reads");
+    let fault = first_fault.expect("a fault record");
+    let after: Vec<_> = transitions
+        .iter()
+        .filter(|t| t.robot_time_ns >= fault.robot_time_ns)
+        .collect();
+    let entered = |to: &str| after.iter().position(|t| t.to == to);
+    let (Some(faulted), Some(stopped)) = (entered("fault"), entered("safe_stop")) else {
+        panic!("no fault and safe stop after {fault:?}: {after:?}");
+    };
+    assert!(faulted < stopped, "{after:?}");
+    assert_eq!(
+        after[stopped].robot_time_ns, fault.robot_time_ns,
+        "{after:?}"
+    );
+    let acknowledged = after[stopped + 1..]
+        .first()
+        .unwrap_or_else(|| panic!("never acknowledged: {after:?}"));
+    assert!(
+        acknowledged.from == "safe_stop" && ["retract", "done"].contains(&acknowledged.to.as_str()),
+        "{acknowledged:?}"
+    );
+    let at_rest_from = fault.robot_time_ns + (settle_s(&fault.code) * 1e9) as u64;
+    for (t, qd) in states
+        .iter()
+        .filter(|(t, _)| (at_rest_from..acknowledged.robot_time_ns).contains(t))
+    {
+        let fastest = qd.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        assert!(
+            fastest <= 1e-3,
+            "a joint turns at {fastest} rad/s at {t} ns, after the {} fault at {} ns and before \
+             the acknowledgement",
+            fault.code,
+            fault.robot_time_ns
+        );
+    }
 }
