@@ -627,8 +627,7 @@ impl PathBuilder<'_> {
             // The turn also turns the force, which keeps its direction in the probe's frame:
             // its tangential part changes by at most `|F| |turn|`.
             let radius_row = if k == 1 {
-                let n_per_rad = stiffness * self.limits.force.face_radius_m
-                    + Vector3::from(self.state.measured_wrench.force_n).norm();
+                let n_per_rad = stiffness * self.limits.force.face_radius_m + s.force_magnitude_n;
                 Affine::constant(radius - n_per_rad * s.lag_turn_rad.norm())
                     .plus_term(col_turn_bound(self.references.len()), -n_per_rad / MM)
             } else {

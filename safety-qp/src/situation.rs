@@ -40,6 +40,8 @@ pub(crate) struct Situation {
     pub(crate) normal_force_n: f64,
     /// Measured force in the skin's tangent plane, N.
     pub(crate) lateral_force_n: Vector3<f64>,
+    /// Magnitude of the measured force, N.
+    pub(crate) force_magnitude_n: f64,
     /// Shear that comes with each newton of normal force, `F_t / max(F_n, threshold)`: the
     /// force keeps its direction in the probe's frame as the tissue is pressed further.
     pub(crate) shear_per_normal_n: Vector3<f64>,
@@ -201,6 +203,7 @@ impl Situation {
             surface_normal,
             normal_force_n,
             lateral_force_n,
+            force_magnitude_n: force.norm(),
             shear_per_normal_n,
             hidden_shear_n,
             in_contact,

@@ -480,9 +480,8 @@ impl<'a> Checker<'a> {
         let n = &self.s.normal;
         let tangential = displacement - n * n.dot(displacement);
         let normal_change = -k * n.dot(displacement);
-        let force = Vector3::from(self.state.measured_wrench.force_n).norm();
         (self.s.lateral_force_n + self.s.shear_per_normal_n * normal_change - tangential * k).norm()
-            + (k * self.limits.force.face_radius_m + force) * turn_rad
+            + (k * self.limits.force.face_radius_m + self.s.force_magnitude_n) * turn_rad
             + self.s.hidden_shear_n
     }
 

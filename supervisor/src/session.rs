@@ -386,7 +386,8 @@ impl Run {
     }
 
     /// `value` as JSON for a record. One that cannot be written as JSON is an audit failure
-    /// ([`Self::audit_refused`]), never a silent placeholder: no record holding it is logged.
+    /// ([`Self::audit_refused`]): the arm stops and no record holding it is logged (the null
+    /// returned then is never written).
     fn audit_json(&mut self, value: &impl Serialize) -> serde_json::Value {
         serde_json::to_value(value).unwrap_or_else(|e| {
             self.audit_refused(&format!("a record is not serialisable as JSON: {e}"));
