@@ -292,7 +292,7 @@ pub struct TickRecord {
     pub robot_time_ns: u64,
     /// Supervisor state during the tick.
     pub supervisor_state: String,
-    /// The safety filter's input (`safety_qp::FilterRequest` as JSON).
+    /// The safety filter's input (`safety_wire::FilterRequest` as JSON).
     pub request: serde_json::Value,
     /// The safety filter's decision as JSON (null if the filter did not run).
     pub decision: serde_json::Value,

@@ -1,8 +1,8 @@
 //! `usvla audit replay`: re-runs the safety filter on every logged tick and chunk request and
 //! compares the result with the logged decision, bit for bit (every float by its exact
-//! round-trip text; wall-clock solve times excluded), using `safety_qp::replay`.
+//! round-trip text; wall-clock solve times excluded), using `safety_wire::replay`.
 //!
-//! A logged decision is the `safety_qp::FilterResponse` JSON (`{"tick": {...}}` or
+//! A logged decision is the `safety_wire::FilterResponse` JSON (`{"tick": {...}}` or
 //! `{"chunk": {...}}`, as `usvla safety filter` prints it); a bare `Decision` or
 //! `ChunkDecision` object is accepted too and wrapped according to the request's nominal kind.
 
@@ -80,10 +80,10 @@ struct Logged {
     decision: Value,
 }
 
-fn wrap(decision: Value, request: &safety_qp::FilterRequest) -> Value {
+fn wrap(decision: Value, request: &safety_wire::FilterRequest) -> Value {
     let tag = match request.nominal {
-        safety_qp::Nominal::Step(_) => "tick",
-        safety_qp::Nominal::Chunk(_) => "chunk",
+        safety_wire::Nominal::Step(_) => "tick",
+        safety_wire::Nominal::Chunk(_) => "chunk",
     };
     match &decision {
         Value::Object(m) if m.len() == 1 && (m.contains_key("tick") || m.contains_key("chunk")) => {
@@ -143,24 +143,24 @@ pub fn replay(path: &Path) -> Result<ReplayReport, AuditError> {
                     report.not_run += 1;
                     return ControlFlow::Continue(());
                 }
-                let request: safety_qp::FilterRequest = match serde_json::from_value(logged.request)
-                {
-                    Ok(r) => r,
-                    Err(e) => {
-                        report.unreplayable.push(issue(
-                            tick,
-                            format!("request is not a safety filter request: {e}"),
-                        ));
-                        return ControlFlow::Continue(());
-                    }
-                };
+                let request: safety_wire::FilterRequest =
+                    match serde_json::from_value(logged.request) {
+                        Ok(r) => r,
+                        Err(e) => {
+                            report.unreplayable.push(issue(
+                                tick,
+                                format!("request is not a safety filter request: {e}"),
+                            ));
+                            return ControlFlow::Continue(());
+                        }
+                    };
                 if kind == "tick" {
                     report.ticks_replayed += 1;
                 } else {
                     report.chunks_replayed += 1;
                 }
                 let logged_decision = wrap(logged.decision, &request);
-                match safety_qp::replay(&request, &logged_decision) {
+                match safety_wire::replay(&request, &logged_decision) {
                     Ok(None) => report.matched += 1,
                     Ok(Some(m)) => report.mismatches.push(ReplayIssue {
                         record,

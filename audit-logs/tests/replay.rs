@@ -4,7 +4,8 @@ mod common;
 
 use audit_logs::*;
 use common::*;
-use safety_qp::{FilterRequest, Nominal, Pose};
+use safety_qp::Pose;
+use safety_wire::{FilterRequest, Nominal};
 
 fn tick_for(tick: u64, req: &FilterRequest, decision: serde_json::Value) -> TickRecord {
     let mut r = synthetic::tick_record(tick);

@@ -10,7 +10,8 @@ use std::collections::{BTreeMap, BTreeSet};
 use audit_logs::rerun_export::{RerunSink, export_into, export_rrd, sdk};
 use audit_logs::*;
 use common::*;
-use safety_qp::{Nominal, Pose, SurfaceSpec};
+use safety_qp::{Pose, SurfaceSpec};
+use safety_wire::Nominal;
 
 /// Entity paths and row counts of what reached a memory sink, read back from the Arrow
 /// messages themselves (independently of the sink's own counters).

@@ -14,6 +14,7 @@
 use clarabel::solver::{DefaultSolver, IPSolver};
 use criterion::{Criterion, criterion_group, criterion_main};
 use safety_qp::*;
+use safety_wire::{FilterRequest, Nominal};
 use std::hint::black_box;
 use std::time::Instant;
 

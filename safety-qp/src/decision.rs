@@ -1,6 +1,6 @@
 //! What the filter reports for every tick and every chunk. These records go into the audit log
 //! and are compared bit for bit on replay (wall-clock fields excepted, see
-//! [`crate::request::replay_view`]).
+//! `safety_wire::replay_view`).
 
 use crate::geometry::{Pose, Step};
 use crate::verifier::{Verification, VerifiedCommand};

@@ -111,7 +111,7 @@ impl SafetyFilter {
         limits.validate()?;
         settings.validate()?;
         Ok(Self {
-            limits_hash: limits.stable_hash(),
+            limits_hash: limits.stable_hash()?,
             tick_solver: CachedSolver::new(settings.tick_time_limit_s, settings.max_iterations),
             chunk_solver: CachedSolver::new(settings.chunk_time_limit_s, settings.max_iterations),
             limits,
@@ -586,7 +586,6 @@ fn chunk_poses(situation: &Situation, references: &[Reference], x: &[f64]) -> Ve
 mod tests {
     use super::*;
     use crate::decision::ConstraintKind;
-    use crate::request::{FilterRequest, Nominal};
 
     /// `0.5 x'Px + q'x`.
     fn objective(problem: &ConicProblem, x: &[f64]) -> f64 {
@@ -601,14 +600,18 @@ mod tests {
     /// left-out blocks hold at the answer without them.
     #[test]
     fn blocks_that_cannot_bind_leave_the_optimum_unchanged() {
-        let request: FilterRequest =
+        // A `safety_wire::FilterRequest` line; its fields are the core's own types.
+        let request: serde_json::Value =
             serde_json::from_str(include_str!("../benches/scan_chunk_request.json")).unwrap();
-        let Nominal::Chunk(nominal) = &request.nominal else {
-            panic!("the recorded request holds a chunk")
-        };
-        let filter = SafetyFilter::new(request.limits.clone(), request.settings.clone()).unwrap();
-        let situation = Situation::read(&request.state, &filter.limits).unwrap();
-        let (pruned, _, _) = filter.chunk_problem(&request.state, &situation, nominal);
+        let field = |name: &str| request[name].clone();
+        let state: FilterState = serde_json::from_value(field("state")).unwrap();
+        let limits: Limits = serde_json::from_value(field("limits")).unwrap();
+        let settings: FilterSettings = serde_json::from_value(field("settings")).unwrap();
+        let nominal: Vec<Pose> = serde_json::from_value(request["nominal"]["chunk"].clone())
+            .expect("the recorded request holds a chunk");
+        let filter = SafetyFilter::new(limits, settings).unwrap();
+        let situation = Situation::read(&state, &filter.limits).unwrap();
+        let (pruned, _, _) = filter.chunk_problem(&state, &situation, &nominal);
         let left_out: Vec<_> = pruned.blocks.iter().filter(|b| !b.in_solver).collect();
         // Near the skin at 15 Hz the translation acceleration cones cannot bind (2 v_near dt
         // = 2 mm against a dt² = 2.2 mm), nor can walls half a metre away.

@@ -27,7 +27,6 @@ mod geometry;
 mod limits;
 mod path;
 mod qp;
-mod request;
 mod situation;
 mod state;
 mod stiffness;
@@ -45,10 +44,6 @@ pub use limits::{
     OrientationLimits, SpeedLimits, TimingLimits, WorkspaceLimits,
 };
 pub use qp::ExportedQp;
-pub use request::{
-    FilterRequest, FilterResponse, Nominal, ReplayMismatch, process_line, replay, replay_view,
-    schemas,
-};
 pub use situation::{MID_BAND_JOINTS_RAD, SINGULAR_JOINTS, singularity_band};
 pub use state::{FilterState, JointState, NormalBound, StiffnessBounds, Wrench};
 pub use stiffness::{StiffnessConfig, StiffnessError, StiffnessEstimator};

@@ -281,16 +281,6 @@ enum Looser {
 }
 
 impl Limits {
-    /// Parses limits from TOML and validates them.
-    pub fn from_toml(text: &str) -> Result<Self, LimitsError> {
-        let limits: Self = toml::from_str(text).map_err(|e| LimitsError {
-            field: "<toml>".into(),
-            reason: e.message().replace('\n', " "),
-        })?;
-        limits.validate()?;
-        Ok(limits)
-    }
-
     /// Tilt limit in radians.
     pub fn tilt_max_rad(&self) -> f64 {
         self.orientation.tilt_max_deg.to_radians()
@@ -614,10 +604,11 @@ impl Limits {
     }
 
     /// SHA-256 (hex) of the limits' canonical JSON. Field order is fixed by the struct and
-    /// floats print shortest-round-trip, so equal limits always hash equally.
-    pub fn stable_hash(&self) -> String {
-        let canonical = serde_json::to_vec(self).unwrap_or_default();
-        hex(&Sha256::digest(&canonical))
+    /// floats print shortest-round-trip, so equal limits always hash equally. Limits that
+    /// cannot be written as JSON are an error, never the hash of nothing.
+    pub fn stable_hash(&self) -> Result<String, LimitsError> {
+        let canonical = serde_json::to_vec(self).map_err(|e| err("<json>", &e.to_string()))?;
+        Ok(hex(&Sha256::digest(&canonical)))
     }
 }
 
@@ -682,6 +673,7 @@ mod tests {
         let limits = Limits::default();
         assert_eq!(limits.validate(), Ok(()));
         assert_eq!(limits.stable_hash(), Limits::default().stable_hash());
+        assert_eq!(limits.stable_hash().unwrap().len(), 64);
         let mut tighter = Limits::default();
         tighter.force.hard_max_n = 15.0;
         assert_eq!(tighter.validate(), Ok(()));
@@ -744,16 +736,5 @@ mod tests {
         assert_eq!(limits.validate().unwrap_err().field, "override_reason");
         limits.override_reason = Some("phantom study, approved by safety board".into());
         assert_eq!(limits.validate(), Ok(()));
-    }
-
-    #[test]
-    fn toml_round_trip_and_unknown_fields() {
-        let limits = Limits::from_toml("[force]\nhard_max_n = 18.0\n").unwrap();
-        assert_eq!(limits.force.hard_max_n, 18.0);
-        assert_eq!(limits.speed, SpeedLimits::default());
-        let error = Limits::from_toml("[force]\nhard_max = 18.0\n").unwrap_err();
-        assert_eq!(error.field, "<toml>");
-        let text = toml::to_string(&limits).unwrap();
-        assert_eq!(Limits::from_toml(&text).unwrap(), limits);
     }
 }

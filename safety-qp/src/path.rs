@@ -635,16 +635,28 @@ impl PathBuilder<'_> {
             };
             // Component along `t`: `t·(F_t - K (lag_t + x_t)) + (t·F_t / F_n) ΔF_n` with the
             // normal force's change `ΔF_n = -K n·(lag + x)`: pressing in brings the shear
-            // share of the force with it (`shear_per_normal_n`).
-            let mut rows = vec![radius_row.row()];
-            for t in [t1, t2] {
-                let share = t.dot(&s.shear_per_normal_n);
-                let component =
-                    Affine::constant(t.dot(&lateral_now) - share * stiffness * n.dot(&s.lag_m))
-                        .plus(&dot(&((t + n * share) * k_mm), &position), -1.0);
-                rows.push(component.row());
+            // share of the force with it (`shear_per_normal_n`). Pulling out brings none
+            // back: a face that sticks keeps its elastic shear whatever the normal force (it
+            // falls with the normal force only while the face slips, which the state does
+            // not show). The prediction is therefore `share · max(ΔF_n, 0)`, the larger of
+            // the cone with the share and the cone without it, so both are rows; the second
+            // is the same cone where no shear is measured.
+            let shares = if s.shear_per_normal_n == Vector3::zeros() {
+                vec![Vector3::zeros()]
+            } else {
+                vec![s.shear_per_normal_n, Vector3::zeros()]
+            };
+            for shear_per_normal_n in shares {
+                let mut rows = vec![radius_row.clone().row()];
+                for t in [t1, t2] {
+                    let share = t.dot(&shear_per_normal_n);
+                    let component =
+                        Affine::constant(t.dot(&lateral_now) - share * stiffness * n.dot(&s.lag_m))
+                            .plus(&dot(&((t + n * share) * k_mm), &position), -1.0);
+                    rows.push(component.row());
+                }
+                problem.cone(ConstraintKind::LateralForce, k - 1, true, rows);
             }
-            problem.cone(ConstraintKind::LateralForce, k - 1, true, rows);
         }
     }
 

@@ -469,18 +469,27 @@ impl<'a> Checker<'a> {
             + k * (-self.s.normal.dot(displacement) + self.limits.force.face_radius_m * turn_rad)
     }
 
-    /// Tangential spring with the force's own direction: `F_t' = F_t + (F_t / F_n) ΔF_n -
-    /// k P_t Δp` with `ΔF_n = -k n·Δp` (pressing in brings the force's shear share with it,
-    /// `shear_per_normal_n`); a turn by `θ` from the measured orientation drags a face of
-    /// radius `a` along the skin by at most `a θ` at any point and turns the force by `θ`, so
-    /// `|F_t'| <= |F_t + (F_t / F_n) ΔF_n - k P_t Δp| + (k a + |F|) θ`, plus the shear the
-    /// normal's error may hide (`hidden_shear_n`); that is convex in `k`, so its largest value
+    /// Tangential spring with the force's own direction: `F_t' = F_t + (F_t / F_n) max(ΔF_n,
+    /// 0) - k P_t Δp` with `ΔF_n = -k n·Δp` (pressing in brings the force's shear share with
+    /// it, `shear_per_normal_n`; pulling out takes none away, since a face that sticks keeps
+    /// its elastic shear); a turn by `θ` from the measured orientation drags a face of radius
+    /// `a` along the skin by at most `a θ` at any point and turns the force by `θ`, so
+    /// `|F_t'| <= |F_t + (F_t / F_n) max(ΔF_n, 0) - k P_t Δp| + (k a + |F|) θ`, plus the shear
+    /// the normal's error may hide (`hidden_shear_n`). For one step the sign of `ΔF_n` does not
+    /// depend on `k`, so the vector is affine in `k` and the bound convex: its largest value
     /// over the interval is at one of the ends.
     fn lateral_force(&self, k: f64, displacement: &Vector3<f64>, turn_rad: f64) -> f64 {
         let n = &self.s.normal;
         let tangential = displacement - n * n.dot(displacement);
+        // Pressing in brings the shear share of the force with it; pulling out brings none
+        // back, since a face that sticks keeps its elastic shear (NaN stays NaN).
         let normal_change = -k * n.dot(displacement);
-        (self.s.lateral_force_n + self.s.shear_per_normal_n * normal_change - tangential * k).norm()
+        let pressed_in = if normal_change < 0.0 {
+            0.0
+        } else {
+            normal_change
+        };
+        (self.s.lateral_force_n + self.s.shear_per_normal_n * pressed_in - tangential * k).norm()
             + (k * self.limits.force.face_radius_m + self.s.force_magnitude_n) * turn_rad
             + self.s.hidden_shear_n
     }

@@ -6,6 +6,7 @@ mod common;
 
 use common::*;
 use safety_qp::*;
+use safety_wire::{FilterRequest, Nominal, replay};
 
 fn filter() -> SafetyFilter {
     SafetyFilter::new(Limits::default(), FilterSettings::default()).unwrap()
@@ -251,7 +252,7 @@ fn a_turn_in_contact_counts_toward_the_shear_whichever_way_it_turns() {
         let turn_rad = nalgebra::Vector3::from(step.dphi_rad).norm();
         // With the force's shear share (9.95 N per 10 N) riding on the normal force's change
         // `-K dp_z`, and the turn dragging the face and turning the force.
-        let normal_change_n = -k_hi * step.dp_m[2];
+        let normal_change_n = (-k_hi * step.dp_m[2]).max(0.0);
         let force_n = 9.95f64.hypot(10.0);
         let sheared_n = (9.95 + 0.995 * normal_change_n - k_hi * step.dp_m[0]).abs()
             + (k_hi * face + force_n) * turn_rad;
@@ -263,4 +264,40 @@ fn a_turn_in_contact_counts_toward_the_shear_whichever_way_it_turns() {
             .expect("lateral-force rows");
         assert!(row.active, "{row:?}");
     }
+}
+
+#[test]
+fn pulling_out_of_the_skin_never_relieves_the_shear_in_the_prediction() {
+    // 10 N pressed in with 9.9 N of shear along +x, 0.1 N below the lateral maximum. A step
+    // 0.5 mm out and 0.2 mm along -x: the tissue under a face that sticks pushes back against
+    // the sideways motion, adding K 0.2 mm of shear along +x (0.2 N per 1000 N/m, more than
+    // the 0.1 N left at the upper stiffness bound); the lighter normal force takes none of it
+    // away while the face sticks. Crediting the shear share of the normal force's fall
+    // (0.99 K 0.5 mm, more than the added shear) would wrongly pass this step.
+    let mut state = pressed(0.005, 10.0);
+    state.measured_wrench.force_n[0] = 9.9;
+    let (k_lo, k_hi) = (state.stiffness.lower_n_m, state.stiffness.upper_n_m);
+    assert!(
+        k_hi * 0.0002 > 0.1 && 0.99 * k_hi * 0.0005 > k_hi * 0.0002 - 0.1,
+        "stiffness {k_hi} N/m does not test the credit"
+    );
+    let out_and_back = [-0.0002, 0.0, 0.0005, 0.0, 0.0, 0.0];
+    let refused = verdict(&state, out_and_back);
+    assert!(
+        !margin(&refused, LimitKind::LateralForce).passed,
+        "{refused:?}"
+    );
+    // The filter's own step keeps the elastic shear within the limit at both stiffness
+    // bounds, and pulling straight out (no sideways motion) still passes.
+    let decision = filter().tick(&state, &out_and_back);
+    let step = decision.command().expect("a verified step").step();
+    for k in [k_lo, k_hi] {
+        let sheared_n = (9.9 - k * step.dp_m[0]).hypot(k * step.dp_m[1]);
+        assert!(sheared_n <= 10.0 + 1e-6, "{sheared_n} N after {step:?}");
+    }
+    let lifted = verdict(&state, RETRACT);
+    assert!(
+        margin(&lifted, LimitKind::LateralForce).passed,
+        "{lifted:?}"
+    );
 }

@@ -6,9 +6,13 @@ mod common;
 
 use common::*;
 use proptest::prelude::*;
+use proptest::test_runner::RngSeed;
 use safety_qp::*;
+use safety_wire::replay_view;
 
 const CASES: u32 = 10_000;
+/// The seed of a run without `PROPTEST_RNG_SEED`.
+const SEED: u64 = 2026;
 
 prop_compose! {
     /// A state inside the safe set: free space above the skin or pressed into it within the
@@ -80,11 +84,24 @@ fn filter(settings: FilterSettings) -> SafetyFilter {
     SafetyFilter::new(Limits::default(), settings).unwrap()
 }
 
+/// [`CASES`] cases from a fixed seed, so that a run is repeatable; `PROPTEST_CASES` and
+/// `PROPTEST_RNG_SEED` override both to explore further (a failure prints its seed's case).
 fn config() -> ProptestConfig {
+    let from_env = ProptestConfig::default();
+    let set = |name: &str| std::env::var_os(name).is_some();
     ProptestConfig {
-        cases: CASES,
+        cases: if set("PROPTEST_CASES") {
+            from_env.cases
+        } else {
+            CASES
+        },
+        rng_seed: if set("PROPTEST_RNG_SEED") {
+            from_env.rng_seed
+        } else {
+            RngSeed::Fixed(SEED)
+        },
         failure_persistence: None,
-        ..ProptestConfig::default()
+        ..from_env
     }
 }
 

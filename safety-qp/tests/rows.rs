@@ -396,3 +396,100 @@ fn a_violated_state_accepts_only_non_worsening_commands() {
         "{decision:?}"
     );
 }
+
+/// The margin the verifier reports for `limit` after `step` (and before it).
+fn margins_of(
+    state: &FilterState,
+    limits: &Limits,
+    step: [f64; 6],
+    limit: LimitKind,
+) -> (f64, Option<f64>) {
+    let verdict = check_step(state, limits, &Step::from_array(step)).unwrap();
+    let margin = verdict
+        .margin(limit)
+        .unwrap_or_else(|| panic!("{limit:?} not checked: {verdict:?}"));
+    (margin.margin, margin.before)
+}
+
+/// The verifier's margins are the physical quantities themselves, recomputed here by hand, so
+/// that an arithmetic slip in any of them changes a number this test pins: the distance to a
+/// keep-in plane whose normal is not a unit vector, the shear after a sideways step at the
+/// stiffness bound that binds, and the margins before the step that recovery compares against
+/// (shear beyond its limit with the normal's error bound, tilt beyond its cone). Every value
+/// is a few operations on numbers of order one, so 1e-12 covers the rounding.
+#[test]
+fn the_verifiers_margins_are_the_physical_values() {
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-12;
+
+    // A keep-in plane z <= 0.5 m, its normal given as (0, 0, 2): 50 mm above the probe at
+    // HIGH, nearer than any wall of the box; 1 mm up leaves 49 mm.
+    let mut limits = Limits::default();
+    limits.workspace.keep_in = vec![HalfSpace {
+        normal: [0.0, 0.0, 2.0],
+        offset_m: 0.5,
+    }];
+    let (after, before) = margins_of(
+        &probe_at(HIGH),
+        &limits,
+        [0.0, 0.0, 0.001, 0.0, 0.0, 0.0],
+        LimitKind::Workspace,
+    );
+    assert!(
+        close(after, 0.049) && close(before.unwrap(), 0.05),
+        "{after} {before:?}"
+    );
+
+    // 10 N pressed in with 3 N of shear along +x. The tissue pushes back against a sideways
+    // step: 0.5 mm along +x leaves 3 - K 0.5 mm, least relieved at the lower stiffness; along
+    // -x it adds K 0.5 mm, most at the upper one. No turn, no normal change, exact normal.
+    let mut sheared = pressed(0.005, 10.0);
+    sheared.measured_wrench.force_n[0] = 3.0;
+    let (k_lo, k_hi) = (sheared.stiffness.lower_n_m, sheared.stiffness.upper_n_m);
+    let limits = Limits::default();
+    let lateral_max = limits.force.lateral_max_n;
+    let (along, before) = margins_of(
+        &sheared,
+        &limits,
+        [0.0005, 0.0, 0.0, 0.0, 0.0, 0.0],
+        LimitKind::LateralForce,
+    );
+    assert!(close(along, lateral_max - (3.0 - k_lo * 0.0005)), "{along}");
+    assert!(close(before.unwrap(), lateral_max - 3.0), "{before:?}");
+    let (against, _) = margins_of(
+        &sheared,
+        &limits,
+        [-0.0005, 0.0, 0.0, 0.0, 0.0, 0.0],
+        LimitKind::LateralForce,
+    );
+    assert!(
+        close(against, lateral_max - (3.0 + k_hi * 0.0005)),
+        "{against}"
+    );
+
+    // 12 N of shear with a normal known to within 0.1 rad: the margin before is the limit less
+    // the measured shear and the most the error may hide, |F| sin 0.1.
+    let mut over = pressed(0.005, 10.0);
+    over.measured_wrench.force_n[0] = 12.0;
+    over.normal_bound = NormalBound::Within {
+        error_rad: 0.1,
+        growth_rad_per_m: 0.0,
+    };
+    let (_, before) = margins_of(&over, &limits, [0.0; 6], LimitKind::LateralForce);
+    let hidden = 12.0f64.hypot(10.0) * 0.1f64.sin();
+    assert!(
+        close(before.unwrap(), lateral_max - 12.0 - hidden),
+        "{before:?}"
+    );
+
+    // Far from the skin, tilted 50 degrees: 5 degrees outside the cone before and after a
+    // step that does not turn.
+    let mut tilted = probe_at(HIGH);
+    tilted.commanded_pose.rotation_vector_rad = rotation_down_tilted(50f64.to_radians(), 0.4, 0.0);
+    tilted.measured_pose = tilted.commanded_pose;
+    let (after, before) = margins_of(&tilted, &limits, [0.0; 6], LimitKind::Tilt);
+    let outside = -5f64.to_radians();
+    assert!(
+        close(after, outside) && close(before.unwrap(), outside),
+        "{after} {before:?}"
+    );
+}

@@ -410,7 +410,8 @@ impl SessionConfig {
             (Some(path), None) => {
                 let text = std::fs::read_to_string(path)
                     .map_err(|e| bad("limits_file", format!("{}: {e}", path.display())))?;
-                Limits::from_toml(&text).map_err(|e| bad("limits_file", e.to_string()))?
+                safety_wire::limits_from_toml(&text)
+                    .map_err(|e| bad("limits_file", e.to_string()))?
             }
             (None, Some(limits)) => limits.clone(),
             (None, None) => Limits::default(),

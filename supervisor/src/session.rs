@@ -35,10 +35,10 @@ use hw_ur7e::{Driver, RobotState, Ur7e};
 use nalgebra::{Isometry3, Vector3};
 use policy_api::{ActionChunk, ActionSpace, Observation, OutputCheck, rotation};
 use safety_qp::{
-    Decision, FilterRequest, FilterSettings, FilterState, JointState, Limits, Nominal, NormalBound,
-    Outcome, Pose, SafetyFilter, Step, StiffnessConfig, StiffnessEstimator, Wrench, angle_between,
-    probe_axis,
+    Decision, FilterSettings, FilterState, JointState, Limits, NormalBound, Outcome, Pose,
+    SafetyFilter, Step, StiffnessConfig, StiffnessEstimator, Wrench, angle_between, probe_axis,
 };
+use safety_wire::{FilterRequest, Nominal};
 use serde::Serialize;
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;

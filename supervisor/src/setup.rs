@@ -230,7 +230,7 @@ pub fn prepare(
         version: info.version.clone(),
         weights_sha256: info.weights_sha256.clone(),
     });
-    session_info.limits_sha256 = Some(limits.stable_hash());
+    session_info.limits_sha256 = Some(limits.stable_hash().map_err(|e| err("limits", e))?);
     let writer_options = WriterOptions {
         max_file_bytes: config.audit.max_file_mib.map(|m| m << 20),
         ..WriterOptions::default()

@@ -281,9 +281,9 @@ pub fn index_of(c: &Contents, topic: &str, nth: usize) -> usize {
 /// an identity Jacobian and the default limits.
 pub fn request(
     tick: u64,
-    nominal: safety_qp::Nominal,
+    nominal: safety_wire::Nominal,
     surface: Option<safety_qp::SurfaceSpec>,
-) -> safety_qp::FilterRequest {
+) -> safety_wire::FilterRequest {
     let pose = safety_qp::Pose {
         position_m: [0.0, 0.0, 0.3],
         rotation_vector_rad: [std::f64::consts::PI, 0.0, 0.0],
@@ -292,7 +292,7 @@ pub fn request(
     for (i, row) in jacobian.iter_mut().enumerate() {
         row[i] = 1.0;
     }
-    safety_qp::FilterRequest {
+    safety_wire::FilterRequest {
         state: safety_qp::FilterState {
             tick,
             tick_period_s: 1.0 / 15.0,

@@ -373,7 +373,7 @@ pub fn collect(path: &Path, record_limit: usize) -> Result<SessionData, AuditErr
             match attachment.name {
                 "session.toml" => config = config_facts(&text()),
                 "limits.toml" => {
-                    limits = safety_qp::Limits::from_toml(&text())
+                    limits = safety_wire::limits_from_toml(&text())
                         .map_err(|e| format!("limits.toml does not parse: {e}"));
                     if let Ok(l) = &limits {
                         contact_threshold_n.set(l.force.contact_threshold_n);

@@ -2,7 +2,7 @@
 
 use anyhow::Context;
 use clap::Subcommand;
-use safety_qp::{FilterResponse, process_line, schemas};
+use safety_wire::{FilterResponse, process_line, schemas};
 use std::io::{BufRead, Write};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;

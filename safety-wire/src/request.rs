@@ -1,11 +1,9 @@
 //! The JSON-lines interface of `usvla safety filter`, the schemas of `usvla safety schema`, and
 //! the bit-for-bit replay comparison the audit log uses.
 
-use crate::decision::{ChunkDecision, Decision};
-use crate::filter::{FilterSettings, SafetyFilter};
-use crate::geometry::Pose;
-use crate::limits::{Limits, LimitsError};
-use crate::state::FilterState;
+use safety_qp::{
+    ChunkDecision, Decision, FilterSettings, FilterState, Limits, LimitsError, Pose, SafetyFilter,
+};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
