@@ -493,3 +493,31 @@ fn the_verifiers_margins_are_the_physical_values() {
         "{after} {before:?}"
     );
 }
+
+/// What the driver receives is what was verified: the command of a tick carries that tick,
+/// the step sent, the target it reaches from the commanded pose (recomputed here as `p + dp`
+/// and `exp(dphi) R`) and the hash of the limits it was checked against.
+#[test]
+fn a_verified_command_carries_its_tick_step_target_and_limits() {
+    let mut state = probe_at(HIGH);
+    state.tick = 41;
+    let step = [0.001, -0.0005, 0.0002, 0.0, 0.003, -0.002];
+    let decision = filter().tick(&state, &step);
+    let command = decision.command().expect("a safe step is sent");
+    assert_eq!(command.tick(), 41);
+    assert_eq!(command.step().to_array(), step);
+    let start = state.commanded_pose.to_isometry();
+    let turned = nalgebra::UnitQuaternion::from_scaled_axis(nalgebra::Vector3::new(
+        step[3], step[4], step[5],
+    )) * start.rotation;
+    let target = command.target_pose();
+    for i in 0..3 {
+        assert!((target.translation.vector[i] - (HIGH[i] + step[i])).abs() <= 1e-15);
+        assert!((command.target().position_m[i] - (HIGH[i] + step[i])).abs() <= 1e-15);
+    }
+    assert!(target.rotation.angle_to(&turned) <= 1e-12, "{target:?}");
+    assert_eq!(
+        command.limits_hash(),
+        Limits::default().stable_hash().unwrap()
+    );
+}
