@@ -379,10 +379,43 @@ impl PathBuilder<'_> {
         );
 
         if near {
-            // Into tissue near the skin: -n·dp_k <= v_into dt  <=>  v_into dt + n·dp_k >= 0.
+            // Into tissue near the skin: -n·dp_k <= v_into dt  <=>  v_into dt + n·dp_k >= 0
+            // about the estimate n̂. About the true normal n, within δ of it, the inward speed
+            // is larger by at most `c |dp_k|` with the chord `c = 2 sin(δ / 2)`
+            // (`NormalBound::chord`, δ at one step's travel `v_max dt`), so where c > 0 the
+            // row is the cone `c |dp_k| <= v_into dt + n̂·dp_k`. The inward speed is never
+            // more than `|dp_k|` either, so where `c >= 1` (δ >= 60 degrees, where the cone
+            // would slow a straight descent to half or less) the row is the ball
+            // `|dp_k| <= v_into dt` instead. That is for the step this tick executes (k = 1);
+            // a chunk's later steps keep the row about the estimate, as for the turn terms:
+            // the tick QP filters each again with its own bound, while the bound's growth over
+            // a chunk's travel would slow the whole plan to the into-tissue speed. With an
+            // unknown bound the unknown-normal rows allow no sideways motion.
             let into =
                 dot(&s.normal, &here.dp).plus_constant(l.speed.into_tissue_m_s * dt * MM - TIGHTEN);
-            problem.linear(ConstraintKind::IntoTissue, step_index, true, into.row());
+            let chord = match k {
+                1 => self.state.normal_bound.chord(s.v_max_m_s * dt),
+                _ => Some(0.0),
+            };
+            match chord {
+                Some(chord) if chord >= 1.0 => cone(
+                    problem,
+                    ConstraintKind::IntoTissue,
+                    step_index,
+                    l.speed.into_tissue_m_s * dt * MM - TIGHTEN,
+                    here.dp.clone(),
+                ),
+                Some(chord) if chord > 0.0 => {
+                    let mut rows = vec![into.row()];
+                    rows.extend(
+                        here.dp
+                            .iter()
+                            .map(|e| Affine::default().plus(e, chord).row()),
+                    );
+                    problem.cone(ConstraintKind::IntoTissue, step_index, true, rows);
+                }
+                _ => problem.linear(ConstraintKind::IntoTissue, step_index, true, into.row()),
+            }
         }
         self.add_workspace(problem, k);
         self.add_barriers(problem, k, near);
@@ -534,7 +567,15 @@ impl PathBuilder<'_> {
         // cone `((barrier row) / (K a) - |φ_lag|, ψ_1) ∈ SOC` (mrad). A chunk's later steps
         // keep the translation-only row: the tick QP filters each of them again, with its own
         // measured force and turn, when it comes.
+        // About the true normal, within δ of the estimate, the measured force's normal part
+        // is at most `hidden_normal_force_n` more, and a displacement `d` presses in by at most
+        // `c |d|` more (chord `c = 2 sin(δ/2)`, δ at one step's travel). For the step this tick
+        // executes `|d| <= |lag| + v_max dt`, so `K c (|lag| + v_max dt)` tightens the row; a
+        // chunk's later steps keep it too, and the tick QP filters each with its own.
         let lag_along_normal = n.dot(&s.lag_m);
+        let one_step_m = s.v_max_m_s * s.dt;
+        let chord = self.state.normal_bound.chord(one_step_m).unwrap_or(0.0);
+        let hidden_travel_m = chord * (s.lag_m.norm() + one_step_m);
         let face_m = l.force.face_radius_m;
         let lag_turn_mrad = s.lag_turn_rad.norm() * MM;
         for stiffness in [
@@ -542,9 +583,9 @@ impl PathBuilder<'_> {
             self.state.stiffness.upper_n_m,
         ] {
             let k_mm = stiffness / MM;
-            let h_0 = l.force.hard_max_n - s.normal_force_n;
+            let h_0 = l.force.hard_max_n - s.normal_force_n - s.hidden_normal_force_n;
             let margin = Margin {
-                h_const: h_0 + stiffness * lag_along_normal,
+                h_const: h_0 + stiffness * (lag_along_normal - hidden_travel_m),
                 h_0,
                 per_step_reach: k_mm * self.fastest_step_mm(),
                 sure_per_step: k_mm * self.sure_step_mm(),

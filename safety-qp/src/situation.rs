@@ -48,6 +48,10 @@ pub(crate) struct Situation {
     /// Most the shear about the true normal can exceed `lateral_force_n`, N: `|F| sin δ` for
     /// the normal's error bound `δ` at the commanded position.
     pub(crate) hidden_shear_n: f64,
+    /// Most the normal force about the true normal can exceed `normal_force_n`, N:
+    /// `|F| cos(max(a - δ, 0)) - F·n̂` for the force's angle `a` from the estimate and the
+    /// normal's error bound `δ` at the commanded position.
+    pub(crate) hidden_normal_force_n: f64,
     /// Whether the probe touches the skin: a measured force of at least the contact threshold
     /// in any direction (a force mostly tangential to a wrong normal estimate still counts),
     /// or the commanded position on or below the surface.
@@ -152,6 +156,17 @@ impl Situation {
         let hidden_shear_n = state.normal_bound.error_rad(0.0).map_or(0.0, |delta| {
             force.norm() * delta.min(std::f64::consts::FRAC_PI_2).sin()
         });
+        // The force's angle from the true normal is at least its angle `a` from the estimate
+        // less δ, so its component along the true normal is at most `|F| cos(max(a - δ, 0))`.
+        // As for the shear, an unknown bound adds nothing: its own rows allow only slow motion
+        // along the probe axis.
+        let hidden_normal_force_n = match state.normal_bound.error_rad(0.0) {
+            Some(delta) if force.norm() > 0.0 => {
+                let angle = force.angle(&normal);
+                force.norm() * (angle - delta).max(0.0).cos() - normal_force_n
+            }
+            _ => 0.0,
+        };
         let distance_m = query.map(|q| q.distance_m);
         let surface_normal = query.map(|q| q.normal);
         let dt = state.tick_period_s;
@@ -206,6 +221,7 @@ impl Situation {
             force_magnitude_n: force.norm(),
             shear_per_normal_n,
             hidden_shear_n,
+            hidden_normal_force_n,
             in_contact,
             face_axis,
             centre_of_pressure_m: centre_of_pressure_m(

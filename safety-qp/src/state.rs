@@ -89,6 +89,15 @@ impl NormalBound {
         (limit_rad > 0.0).then_some(limit_rad)
     }
 
+    /// Most the component of a motion along the true normal can differ from its component
+    /// along the estimate, per unit of the motion's length: `|(n - n̂)·v| <= |n - n̂| |v|`, and
+    /// two unit vectors `δ` apart are `2 sin(δ/2)` apart (`δ` at `travel_m`, capped at π).
+    /// 0 when exact; `None` when unknown.
+    pub fn chord(&self, travel_m: f64) -> Option<f64> {
+        self.error_rad(travel_m)
+            .map(|delta| 2.0 * (0.5 * delta.min(std::f64::consts::PI)).sin())
+    }
+
     /// How far the estimate may be from the true normal at `travel_m` from the commanded
     /// position, rad: `δ = error_rad + growth_rad_per_m · travel_m` (0 when exact); `None`
     /// when unknown.

@@ -285,8 +285,12 @@ impl<'a> Checker<'a> {
             ),
         ];
         if self.near_skin() {
-            // Inward speed is the component of dp against the outward normal.
-            let inward = -self.s.normal.dot(&dp);
+            // Inward speed is the component of dp against the outward normal: about the
+            // estimate `-n̂·dp`, about the true normal at most `|dp| 2 sin(δ/2)` more for the
+            // normal's error bound δ at the step's travel, and never more than `|dp|` (an
+            // unknown bound allows no sideways motion instead: `unknown_normal_limits`).
+            let about_estimate = -self.s.normal.dot(&dp);
+            let inward = min_margin([dp.norm(), about_estimate + self.normal_chord() * dp.norm()]);
             margins.push(plain(
                 LimitKind::IntoTissue,
                 self.limits.speed.into_tissue_m_s * dt - inward,
@@ -320,7 +324,7 @@ impl<'a> Checker<'a> {
         if self.near_skin() {
             margins.push(recovering(
                 LimitKind::ContactForce,
-                f.hard_max_n - self.s.normal_force_n,
+                f.hard_max_n - self.s.normal_force_n - self.s.hidden_normal_force_n,
                 min_margin(
                     self.stiffness_ends()
                         .map(|k| f.hard_max_n - self.normal_force(k, &displacement, turn_rad)),
@@ -460,13 +464,30 @@ impl<'a> Checker<'a> {
         min_margin(walls.chain(planes))
     }
 
-    /// Spring model: `F_n' = F_n + k (-n · Δp) + k a θ` for a step that moves the TCP by `Δp`
-    /// and turns the probe by the angle `θ` from where the force was measured: no point of a
-    /// face of radius `a` (`force.face_radius_m`) travels into the tissue by more than
-    /// `-n·Δp + a θ`.
+    /// Spring model about the true normal: `F_n' = F_n + H + k (-n̂·Δp + c |Δp|) + k a θ` for
+    /// a step that moves the TCP by `Δp` and turns the probe by the angle `θ` from where the
+    /// force was measured: no point of a face of radius `a` (`force.face_radius_m`) travels
+    /// into the tissue by more than `-n·Δp + a θ`; the true normal `n` is within δ of the
+    /// estimate `n̂`, so `-n·Δp <= -n̂·Δp + c |Δp|` with the chord `c = 2 sin(δ/2)` (δ at the
+    /// step's travel), and the measured force's component along it exceeds `F_n` by at most
+    /// `H` (`hidden_normal_force_n`).
     fn normal_force(&self, k: f64, displacement: &Vector3<f64>, turn_rad: f64) -> f64 {
+        let chord = self.normal_chord();
         self.s.normal_force_n
-            + k * (-self.s.normal.dot(displacement) + self.limits.force.face_radius_m * turn_rad)
+            + self.s.hidden_normal_force_n
+            + k * (-self.s.normal.dot(displacement)
+                + chord * displacement.norm()
+                + self.limits.force.face_radius_m * turn_rad)
+    }
+
+    /// The chord between the estimate and the true normal at the step's travel
+    /// ([`NormalBound::chord`]); an unknown bound counts as none, since its own limits allow
+    /// no sideways motion and only a slow approach.
+    fn normal_chord(&self) -> f64 {
+        self.state
+            .normal_bound
+            .chord(self.step.dp().norm())
+            .unwrap_or(0.0)
     }
 
     /// Tangential spring with the force's own direction: `F_t' = F_t + (F_t / F_n) max(ΔF_n,

@@ -170,8 +170,22 @@ fn a_chunk_driving_a_joint_into_its_limit_stops_the_joint_there() {
     assert!(worst >= -TIGHTENING, "{worst} at {at:?}");
 }
 
+/// 48 cases from a fixed seed, so that a run repeats; `PROPTEST_RNG_SEED` explores further.
+fn config() -> proptest::prelude::ProptestConfig {
+    let from_env = proptest::prelude::ProptestConfig::with_cases(48);
+    let seeded = std::env::var_os("PROPTEST_RNG_SEED").is_some();
+    proptest::prelude::ProptestConfig {
+        rng_seed: if seeded {
+            from_env.rng_seed
+        } else {
+            proptest::test_runner::RngSeed::Fixed(2026)
+        },
+        ..from_env
+    }
+}
+
 proptest::proptest! {
-    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(48))]
+    #![proptest_config(config())]
 
     /// Rows left out of the solver because they provably cannot bind hold at the solution like
     /// the solved ones: no reported row of any step is violated, whatever the joints' distance

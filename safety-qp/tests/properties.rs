@@ -120,6 +120,48 @@ proptest! {
         prop_assert!(decision.command().is_some(), "{:?}", decision.outcome);
     }
 
+    /// 1b. Soundness about the true normal: the filter is told a skin normal up to δ off the
+    /// truth, with the bound δ (`NormalBound::Within`), and what it sends satisfies every
+    /// limit about the true normal, measured by the oracle on the true flat skin. This is the
+    /// tightening of DESIGN.md section 4 end to end: the tilt cone `θ_max - δ` and the shear
+    /// the error may hide, `|F| sin δ`.
+    #[test]
+    fn soundness_about_the_true_normal(
+        state in safe_state(),
+        nominal in nominal(),
+        bound_fraction in 0.0f64..=1.0,
+        error_fraction in 0.0f64..=1.0,
+        error_azimuth in -3.2f64..3.2,
+    ) {
+        // Inside the cone the filter is told, `θ_max - δ` about the estimate, whatever the
+        // estimate's error (at most δ): a state outside it may only recover about the estimate,
+        // which bounds the true tilt by its tilt before plus δ, not by θ_max.
+        // The state is drawn within 40 degrees of the truth, so δ <= (45° - tilt) / 2 keeps it
+        // at least 2δ inside the cone about the truth and so inside the told one.
+        let axis_down = probe_axis(&state.commanded_pose.to_isometry());
+        let true_tilt = axis_down.angle(&-nalgebra::Vector3::z());
+        let bound_rad = bound_fraction * 0.1f64.min(0.5 * (Limits::default().tilt_max_rad() - true_tilt));
+        let mut told = state.clone();
+        let error_rad = bound_rad * error_fraction;
+        let axis = nalgebra::Vector3::new(error_azimuth.cos(), error_azimuth.sin(), 0.0);
+        let estimate = nalgebra::UnitQuaternion::from_scaled_axis(axis * error_rad) * nalgebra::Vector3::z();
+        told.contact_normal = Some(estimate.into());
+        told.normal_bound = NormalBound::Within { error_rad: bound_rad, growth_rad_per_m: 0.0 };
+        let decision = filter(FilterSettings::default()).tick(&told, &nominal);
+        let mut truth = state;
+        truth.contact_normal = None;
+        truth.surface = Some(flat_skin());
+        if let Some(command) = decision.command() {
+            let margins = oracle(&truth, &Limits::default(), &command.step());
+            for (limit, before, after) in &margins.0 {
+                // A state the estimate's error puts outside a limit about the truth may only
+                // recover; one inside must stay inside.
+                let floor = if *before < 0.0 { *before - EPS } else { -EPS };
+                prop_assert!(*after >= floor, "{limit}: {before} -> {after} (estimate {error_rad} rad off, bound {bound_rad})");
+            }
+        }
+    }
+
     /// 2. Minimal intervention: an already safe step passes unchanged.
     #[test]
     fn minimal_intervention(state in safe_state(), fraction in prop::array::uniform6(-1.0f64..1.0)) {
