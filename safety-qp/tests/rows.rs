@@ -415,8 +415,8 @@ fn margins_of(
 /// that an arithmetic slip in any of them changes a number this test pins: the distance to a
 /// keep-in plane whose normal is not a unit vector, the shear after a sideways step at the
 /// stiffness bound that binds, and the margins before the step that recovery compares against
-/// (shear beyond its limit with the normal's error bound, tilt beyond its cone). Every value
-/// is a few operations on numbers of order one, so 1e-12 covers the rounding.
+/// (shear beyond its limit and the normal force with the normal's error bound, tilt beyond its
+/// cone). Every value is a few operations on numbers of order one, so 1e-12 covers the rounding.
 #[test]
 fn the_verifiers_margins_are_the_physical_values() {
     let close = |a: f64, b: f64| (a - b).abs() <= 1e-12;
@@ -478,6 +478,14 @@ fn the_verifiers_margins_are_the_physical_values() {
     let hidden = 12.0f64.hypot(10.0) * 0.1f64.sin();
     assert!(
         close(before.unwrap(), lateral_max - 12.0 - hidden),
+        "{before:?}"
+    );
+    // The same force's part along a normal 0.1 rad nearer to it than the estimate: |F| times
+    // the cosine of its angle from the estimate, atan(12 / 10), less 0.1.
+    let (_, before) = margins_of(&over, &limits, [0.0; 6], LimitKind::ContactForce);
+    let along_true = 12.0f64.hypot(10.0) * (12.0f64.atan2(10.0) - 0.1).cos();
+    assert!(
+        close(before.unwrap(), limits.force.hard_max_n - along_true),
         "{before:?}"
     );
 
