@@ -447,20 +447,11 @@ fn the_verifiers_margins_are_the_physical_values() {
     let (k_lo, k_hi) = (sheared.stiffness.lower_n_m, sheared.stiffness.upper_n_m);
     let limits = Limits::default();
     let lateral_max = limits.force.lateral_max_n;
-    let (along, before) = margins_of(
-        &sheared,
-        &limits,
-        [0.0005, 0.0, 0.0, 0.0, 0.0, 0.0],
-        LimitKind::LateralForce,
-    );
+    let shear_after = |step| margins_of(&sheared, &limits, step, LimitKind::LateralForce);
+    let (along, before) = shear_after([0.0005, 0.0, 0.0, 0.0, 0.0, 0.0]);
     assert!(close(along, lateral_max - (3.0 - k_lo * 0.0005)), "{along}");
     assert!(close(before.unwrap(), lateral_max - 3.0), "{before:?}");
-    let (against, _) = margins_of(
-        &sheared,
-        &limits,
-        [-0.0005, 0.0, 0.0, 0.0, 0.0, 0.0],
-        LimitKind::LateralForce,
-    );
+    let (against, _) = shear_after([-0.0005, 0.0, 0.0, 0.0, 0.0, 0.0]);
     assert!(
         close(against, lateral_max - (3.0 + k_hi * 0.0005)),
         "{against}"
@@ -487,6 +478,30 @@ fn the_verifiers_margins_are_the_physical_values() {
     assert!(
         close(before.unwrap(), limits.force.hard_max_n - along_true),
         "{before:?}"
+    );
+
+    // A pure 2 mrad turn about the probe axis with 3 N of shear: the turn drags the face's
+    // rim up to `a` times its angle along the skin and turns the force with the face, so the
+    // shear may grow by (K a + |F|) 2 mrad, most at the upper stiffness.
+    let face = limits.force.face_radius_m;
+    let (turned, _) = shear_after([0.0, 0.0, 0.0, 0.0, 0.0, 0.002]);
+    let grown = (k_hi * face + 3.0f64.hypot(10.0)) * 0.002;
+    assert!(close(turned, lateral_max - 3.0 - grown), "{turned}");
+
+    // 5 mm above the skin with a normal known to within 0.1 rad: a step 0.6 mm sideways and
+    // 0.3 mm down moves in by 0.3 mm about the estimate, and by up to 2 sin(0.05) |dp| more
+    // about the true normal.
+    let mut near = probe_at([0.0, 0.0, SKIN_Z + 0.005]);
+    near.normal_bound = over.normal_bound;
+    let step = [0.0006, 0.0, -0.0003, 0.0, 0.0, 0.0];
+    let (into, _) = margins_of(&near, &limits, step, LimitKind::IntoTissue);
+    let length = 0.0006f64.hypot(0.0003);
+    let inward = 0.0003 + 2.0 * 0.05f64.sin() * length;
+    let allowed = limits.speed.into_tissue_m_s * near.tick_period_s;
+    assert!(close(into, allowed - inward), "{into}");
+    assert!(
+        into < 0.0,
+        "the step must be refused about the true normal: {into}"
     );
 
     // Far from the skin, tilted 50 degrees: 5 degrees outside the cone before and after a
