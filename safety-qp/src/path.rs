@@ -391,30 +391,34 @@ impl PathBuilder<'_> {
             // the tick QP filters each again with its own bound, while the bound's growth over
             // a chunk's travel would slow the whole plan to the into-tissue speed. With an
             // unknown bound the unknown-normal rows allow no sideways motion.
-            let into =
-                dot(&s.normal, &here.dp).plus_constant(l.speed.into_tissue_m_s * dt * MM - TIGHTEN);
             let chord = match k {
-                1 => self.state.normal_bound.chord(s.v_max_m_s * dt),
-                _ => Some(0.0),
+                1 => self
+                    .state
+                    .normal_bound
+                    .chord(s.v_max_m_s * dt)
+                    .unwrap_or(0.0),
+                _ => 0.0,
             };
-            match chord {
-                Some(chord) if chord >= 1.0 => cone(
+            let into_tissue_mm = l.speed.into_tissue_m_s * dt * MM - TIGHTEN;
+            let into = dot(&s.normal, &here.dp).plus_constant(into_tissue_mm);
+            if chord >= 1.0 {
+                cone(
                     problem,
                     ConstraintKind::IntoTissue,
                     step_index,
-                    l.speed.into_tissue_m_s * dt * MM - TIGHTEN,
+                    into_tissue_mm,
                     here.dp.clone(),
-                ),
-                Some(chord) if chord > 0.0 => {
-                    let mut rows = vec![into.row()];
-                    rows.extend(
-                        here.dp
-                            .iter()
-                            .map(|e| Affine::default().plus(e, chord).row()),
-                    );
-                    problem.cone(ConstraintKind::IntoTissue, step_index, true, rows);
-                }
-                _ => problem.linear(ConstraintKind::IntoTissue, step_index, true, into.row()),
+                );
+            } else if chord > 0.0 {
+                let mut rows = vec![into.row()];
+                rows.extend(
+                    here.dp
+                        .iter()
+                        .map(|e| Affine::default().plus(e, chord).row()),
+                );
+                problem.cone(ConstraintKind::IntoTissue, step_index, true, rows);
+            } else {
+                problem.linear(ConstraintKind::IntoTissue, step_index, true, into.row());
             }
         }
         self.add_workspace(problem, k);

@@ -16,6 +16,20 @@ fn verdict(state: &FilterState, step: [f64; 6]) -> Verification {
     check_step(state, &Limits::default(), &Step::from_array(step)).unwrap()
 }
 
+/// Asserts that the verifier refuses `step` as it stands on `limit`, and returns the filter's
+/// decision on it with the step it sends (a filtered step must be sent).
+fn refused_then_filtered(
+    state: &FilterState,
+    step: [f64; 6],
+    limit: LimitKind,
+) -> (Decision, Step) {
+    let refused = verdict(state, step);
+    assert!(!margin(&refused, limit).passed, "{refused:?}");
+    let decision = filter().tick(state, &step);
+    let sent = decision.command().expect("a verified step").step();
+    (decision, sent)
+}
+
 fn margin(verification: &Verification, limit: LimitKind) -> &LimitMargin {
     verification
         .margin(limit)
@@ -200,14 +214,8 @@ fn a_turn_in_contact_counts_toward_the_contact_force_whichever_way_it_turns() {
         "stiffness {k_hi} N/m too low for this test"
     );
     for turn in [EDGE_IN, EDGE_OUT] {
-        let turned = verdict(&state, turn);
-        assert!(
-            !margin(&turned, LimitKind::ContactForce).passed,
-            "{turned:?}"
-        );
         // The filter lifts the probe by what its turn may press in, and its step passes.
-        let decision = filter().tick(&state, &turn);
-        let step = decision.command().expect("a verified step").step();
+        let (decision, step) = refused_then_filtered(&state, turn, LimitKind::ContactForce);
         let turn_rad = nalgebra::Vector3::from(step.dphi_rad).norm();
         let pressed_in_m = face * turn_rad - step.dp_m[2];
         assert!(pressed_in_m * k_hi <= 0.05 + 1e-6, "{step:?}");
@@ -239,16 +247,10 @@ fn a_turn_in_contact_counts_toward_the_shear_whichever_way_it_turns() {
         "stiffness {k_hi} N/m too low for this test"
     );
     for turn in [EDGE_IN, EDGE_OUT, [0.0, 0.0, 0.0, 0.0, 0.0, 0.005]] {
-        let turned = verdict(&state, turn);
-        assert!(
-            !margin(&turned, LimitKind::LateralForce).passed,
-            "{turned:?}"
-        );
         // The filter's step passes, and it turns at most what the shear left allows after
         // its own sideways motion (the tissue pushes back against a translation, so one along +x
         // relieves the shear: `F_t - K dp`).
-        let decision = filter().tick(&state, &turn);
-        let step = decision.command().expect("a verified step").step();
+        let (decision, step) = refused_then_filtered(&state, turn, LimitKind::LateralForce);
         let turn_rad = nalgebra::Vector3::from(step.dphi_rad).norm();
         // With the force's shear share (9.95 N per 10 N) riding on the normal force's change
         // `-K dp_z`, and the turn dragging the face and turning the force.
@@ -282,15 +284,9 @@ fn pulling_out_of_the_skin_never_relieves_the_shear_in_the_prediction() {
         "stiffness {k_hi} N/m does not test the credit"
     );
     let out_and_back = [-0.0002, 0.0, 0.0005, 0.0, 0.0, 0.0];
-    let refused = verdict(&state, out_and_back);
-    assert!(
-        !margin(&refused, LimitKind::LateralForce).passed,
-        "{refused:?}"
-    );
     // The filter's own step keeps the elastic shear within the limit at both stiffness
     // bounds, and pulling straight out (no sideways motion) still passes.
-    let decision = filter().tick(&state, &out_and_back);
-    let step = decision.command().expect("a verified step").step();
+    let (_, step) = refused_then_filtered(&state, out_and_back, LimitKind::LateralForce);
     for k in [k_lo, k_hi] {
         let sheared_n = (9.9 - k * step.dp_m[0]).hypot(k * step.dp_m[1]);
         assert!(sheared_n <= 10.0 + 1e-6, "{sheared_n} N after {step:?}");
