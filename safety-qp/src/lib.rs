@@ -18,7 +18,8 @@
 //! protects (joints, Jacobian and joint limits come from the caller), never relax a hard
 //! limit, and never produce motion from a state or input it cannot read: those become a safe
 //! stop. It is deterministic: the same inputs give bit-identical decisions (solve times
-//! excepted), which audit replay relies on.
+//! excepted), which audit replay relies on. It reads no file or wire format: the JSON-lines
+//! protocol, the replay comparison and the limits' TOML are the `safety-wire` crate's.
 
 mod decision;
 mod fallback;
