@@ -11,10 +11,14 @@
 //!   the control program decelerates the arm with `stopj` at
 //!   [`contract::STOP_DECEL_RAD_S2`](crate::contract::STOP_DECEL_RAD_S2). A stop only removes
 //!   kinetic energy, never adds a new direction of motion;
-//! - **the force reflex's back-off**: [`DriverConfig::back_off_m`] (at most [`BACK_OFF_MAX_M`])
-//!   along the probe axis away from the patient at [`DriverConfig::back_off_speed_m_s`]. It moves
-//!   away from the only thing the probe presses on, lowers the contact force, and is short and
-//!   slow; the joint-limit, joint-step and tracking monitors still apply to it.
+//! - **the back-off**: along the probe axis away from the patient at
+//!   [`DriverConfig::back_off_speed_m_s`], in steps of [`DriverConfig::back_off_m`], step after
+//!   step while the contact force at a step's end is still over
+//!   [`DriverConfig::back_off_release_n`], at most [`BACK_OFF_MAX_M`] in all. The force reflex
+//!   starts it, and so does [`Driver::withdraw`] (a stop that lifts the probe off the patient).
+//!   It moves away from the only thing the probe presses on and lowers the contact force; a
+//!   patient who keeps pushing into the probe keeps it going. [`Driver::stop`] does not cut it
+//!   short. The joint-limit, joint-step and tracking monitors still apply to it.
 //!
 //! **Command deadline.** While tracking, the supervisor must send a new command within
 //! [`DriverConfig::command_deadline_s`] of the previous one (monotonic time against a real-time
@@ -132,10 +136,15 @@ pub struct DriverConfig {
     pub joint_margin_rad: f64,
     /// Time to reach each new target (one 15 Hz tick), s.
     pub target_period_s: f64,
-    /// Back-off distance after a force reflex, m (0 to [`BACK_OFF_MAX_M`]; 0: no back-off).
+    /// One step of the back-off, m (0 to [`BACK_OFF_MAX_M`]; 0: no back-off).
     pub back_off_m: f64,
-    /// Back-off speed, m/s.
+    /// Back-off speed, m/s. The default is the filter's free-space speed limit (DESIGN.md,
+    /// 0.05 m/s), so that the back-off is never faster than a verified motion.
     pub back_off_speed_m_s: f64,
+    /// The back-off goes on, step after step, while the contact force at a step's end is over
+    /// this, N (below [`Self::reflex_force_n`]). Default 2 N: light contact, under the 5 N
+    /// lower end of the scanning force (DESIGN.md).
+    pub back_off_release_n: f64,
     /// Longest silence between commands while tracking, s: past it the driver stops the arm
     /// and latches [`Fault::CommandDeadline`]. Measured on the monotonic clock from the
     /// command's arrival to a state's receipt; with `tick_sync` on the robot clock from the
@@ -176,7 +185,8 @@ impl Default for DriverConfig {
             joint_margin_rad: 0.02,
             target_period_s: 1.0 / 15.0,
             back_off_m: 0.005,
-            back_off_speed_m_s: 0.01,
+            back_off_speed_m_s: 0.05,
+            back_off_release_n: 2.0,
             command_deadline_s: 3.0 / 15.0,
             max_joint_speed_rad_s: 1.0,
             startup_timeout_s: 5.0,
@@ -218,6 +228,7 @@ impl DriverConfig {
             ("tracking_error_rad", self.tracking_error_rad),
             ("target_period_s", self.target_period_s),
             ("back_off_speed_m_s", self.back_off_speed_m_s),
+            ("back_off_release_n", self.back_off_release_n),
             ("max_joint_speed_rad_s", self.max_joint_speed_rad_s),
             ("startup_timeout_s", self.startup_timeout_s),
             ("tick_sync_timeout_s", self.tick_sync_timeout_s),
@@ -239,6 +250,12 @@ impl DriverConfig {
             return Err(DriverError::Config(format!(
                 "command_deadline_s ({} s) must be longer than target_period_s ({} s)",
                 self.command_deadline_s, self.target_period_s
+            )));
+        }
+        if self.back_off_release_n >= self.reflex_force_n {
+            return Err(DriverError::Config(format!(
+                "back_off_release_n ({} N) must be below reflex_force_n ({} N)",
+                self.back_off_release_n, self.reflex_force_n
             )));
         }
         if !((0.0..=BACK_OFF_MAX_M).contains(&self.back_off_m) && self.joint_margin_rad >= 0.0) {
@@ -472,8 +489,9 @@ enum Plan {
     Hold,
     /// Servo along a segment toward a verified target.
     Track(Segment),
-    /// Servo along a back-off segment.
-    Retract(Segment),
+    /// Servo along a step of the back-off; `total_m` is the back-off's distance so far,
+    /// this step's included.
+    Retract { seg: Segment, total_m: f64 },
     /// Mode ZERO_FT until the program reports FT_ZEROED.
     ZeroFt,
 }
@@ -843,11 +861,47 @@ impl Driver {
     }
 
     /// Stop: hold where the arm is (the program decelerates it with `stopj`). No command is
-    /// then due: the command deadline applies only while tracking.
+    /// then due: the command deadline applies only while tracking. A back-off in progress goes
+    /// on to its end (it moves away from the patient).
     pub fn stop(&self) {
         let mut core = self.inner.core();
-        core.plan = Plan::Hold;
-        core.event("stop requested".into());
+        if matches!(core.plan, Plan::Retract { .. }) {
+            core.event("stop requested: the back-off goes on".into());
+        } else {
+            core.plan = Plan::Hold;
+            core.event("stop requested".into());
+        }
+    }
+
+    /// Stop and lift the probe off the patient: where the contact force is over
+    /// [`DriverConfig::back_off_release_n`] and the arm may move (armed, and no fault latched
+    /// but a force reflex), back off along the probe axis (see the module doc) and then hold;
+    /// otherwise the same as [`Driver::stop`]. A stopped arm in contact would otherwise hold
+    /// the probe where breathing or a moving patient can press into it.
+    pub fn withdraw(&self) {
+        let mut core = self.inner.core();
+        let cfg = &self.inner.cfg;
+        let force_n = core.state.as_ref().map_or(0.0, RobotState::force_n);
+        let may_move = core.armed
+            && matches!(core.fault, None | Some(Fault::ForceReflex { .. }))
+            && cfg.back_off_m > 0.0;
+        if matches!(core.plan, Plan::Retract { .. }) {
+            core.event("withdraw requested: the back-off goes on".into());
+        } else if force_n > cfg.back_off_release_n
+            && may_move
+            && let Some(seg) = back_off_segment(&self.inner, &core, cfg.back_off_m)
+        {
+            core.plan = Plan::Retract {
+                seg,
+                total_m: cfg.back_off_m,
+            };
+            core.event(format!(
+                "withdraw requested: backing off from {force_n:.1} N"
+            ));
+        } else {
+            core.plan = Plan::Hold;
+            core.event("withdraw requested: stopped".into());
+        }
     }
 
     /// Zero the force/torque sensor (the arm must be holding still).
@@ -1029,21 +1083,55 @@ impl Drop for Driver {
     }
 }
 
+/// The first step of a back-off, from where the arm is commanded now.
 fn back_off_segment(inner: &Inner, core: &Core, distance_m: f64) -> Option<Segment> {
     let state = core.state.as_ref()?;
     let q = core.last_cmd_q.unwrap_or(state.q);
     let from = match core.plan {
-        Plan::Track(seg) | Plan::Retract(seg) => seg.at(state.timestamp_s),
+        Plan::Track(seg) | Plan::Retract { seg, .. } => seg.at(state.timestamp_s),
         _ => inner.kin.fk(&q),
     };
+    Some(back_off_step(
+        &inner.cfg,
+        from,
+        state.timestamp_s,
+        distance_m,
+    ))
+}
+
+/// A straight step of `distance_m` along the probe axis away from the patient, from `from` at
+/// robot time `t0_s`, at the back-off speed.
+fn back_off_step(cfg: &DriverConfig, from: Isometry3<f64>, t0_s: f64, distance_m: f64) -> Segment {
     // The TCP z axis points along the beam into the patient: back off along -z.
     let to = from * Isometry3::translation(0.0, 0.0, -distance_m);
-    Some(Segment {
+    Segment {
         from,
         to,
-        t0_s: state.timestamp_s,
-        duration_s: distance_m / inner.cfg.back_off_speed_m_s,
-    })
+        t0_s,
+        duration_s: distance_m / cfg.back_off_speed_m_s,
+    }
+}
+
+/// The plan after a back-off step has ended at `end` with `force_n` measured: another step
+/// while the force is over the release threshold and the whole back-off stays within
+/// [`BACK_OFF_MAX_M`], otherwise hold.
+fn after_back_off_step(
+    cfg: &DriverConfig,
+    end: Isometry3<f64>,
+    t_s: f64,
+    force_n: f64,
+    total_m: f64,
+) -> Plan {
+    // The sum of steps carries rounding: 1 nm of slack keeps the tenth 5 mm step in 50 mm.
+    let next_total_m = total_m + cfg.back_off_m;
+    if force_n > cfg.back_off_release_n && next_total_m <= BACK_OFF_MAX_M + 1e-9 {
+        Plan::Retract {
+            seg: back_off_step(cfg, end, t_s, cfg.back_off_m),
+            total_m: next_total_m,
+        }
+    } else {
+        Plan::Hold
+    }
 }
 
 /// Run the fast monitors on a new state; trip a fault where one fails.
@@ -1081,10 +1169,13 @@ fn monitors(inner: &Inner, core: &mut Core, s: &RobotState, prev_t: Option<f64>)
             && cfg.back_off_m > 0.0
             && let Some(seg) = back_off_segment(inner, core, cfg.back_off_m)
         {
-            core.plan = Plan::Retract(seg);
+            core.plan = Plan::Retract {
+                seg,
+                total_m: cfg.back_off_m,
+            };
         }
     }
-    if matches!(core.plan, Plan::Track(_) | Plan::Retract(_))
+    if matches!(core.plan, Plan::Track(_) | Plan::Retract { .. })
         && let Some(cmd) = core.last_cmd_q
     {
         let error_rad = cmd
@@ -1132,7 +1223,7 @@ fn plan_cycle(inner: &Inner, core: &mut Core, s: &RobotState, dt: f64) -> (Mode,
     let cfg = &inner.cfg;
     // Any fault but a force reflex with its back-off in progress means hold.
     let backing_off = matches!(core.fault, Some(Fault::ForceReflex { .. }))
-        && matches!(core.plan, Plan::Retract(_));
+        && matches!(core.plan, Plan::Retract { .. });
     let may_move = (core.fault.is_none() || backing_off) && core.armed;
     if !may_move && (!matches!(core.plan, Plan::ZeroFt) || core.fault.is_some()) {
         core.plan = Plan::Hold;
@@ -1146,7 +1237,7 @@ fn plan_cycle(inner: &Inner, core: &mut Core, s: &RobotState, dt: f64) -> (Mode,
             core.last_cmd_q = Some(s.q);
             return (Mode::ZeroFt, s.q);
         }
-        Plan::Track(seg) | Plan::Retract(seg) => seg,
+        Plan::Track(seg) | Plan::Retract { seg, .. } => seg,
     };
     let last = core.last_cmd_q.unwrap_or(s.q);
     let pose = seg.at(s.timestamp_s);
@@ -1174,9 +1265,10 @@ fn plan_cycle(inner: &Inner, core: &mut Core, s: &RobotState, dt: f64) -> (Mode,
                 core.last_cmd_q = Some(s.q);
                 return (Mode::Hold, s.q);
             }
-            if matches!(core.plan, Plan::Retract(_)) && seg.done(s.timestamp_s) {
-                // Back-off complete: hold there.
-                core.plan = Plan::Hold;
+            if let Plan::Retract { total_m, .. } = core.plan
+                && seg.done(s.timestamp_s)
+            {
+                core.plan = after_back_off_step(cfg, pose, s.timestamp_s, s.force_n(), total_m);
             }
             core.last_cmd_q = Some(q);
             (Mode::Servo, q)

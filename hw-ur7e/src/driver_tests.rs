@@ -217,15 +217,25 @@ fn force_reflex_trips_backs_off_and_latches() {
         "reflex at {} N",
         tripped.force_n()
     );
-    // It backs off 5 mm (10 N at 2 N/mm) and holds there.
+    // At 2 N/mm it trips about 12.5 mm in. It backs off in 5 mm steps while the force at a
+    // step's end is over 2 N: after one step 15 N, after two 5 N, after three out of the skin,
+    // where it holds. So the TCP rises three steps, and then some: the servo's feedforward
+    // tracks a steady path without lag, and the hold at the end brakes from 50 mm/s with
+    // `stopj` (10 rad/s² on joints turning at about 0.1 rad/s, 10 ms) and takes one cycle to
+    // start: 0.25 + 0.1 mm further, 0.5 mm allowed.
     let settled = wait_robot(&driver, "back-off", |s| {
-        s.force_n() < 16.0 && s.qd.iter().all(|v| v.abs() < 1e-5)
+        s.force_n() <= 2.0 && s.qd.iter().all(|v| v.abs() < 1e-5)
     });
+    let rise_m = settled.tcp_pose.translation.z - tripped.tcp_pose.translation.z;
     assert!(
-        settled.force_n() > 13.0,
-        "backed off to {} N",
-        settled.force_n()
+        (0.015..=0.0155).contains(&rise_m),
+        "backed off {rise_m} m; events {:?}",
+        driver.events()
     );
+    let lateral_m = (settled.tcp_pose.translation.vector.xy()
+        - tripped.tcp_pose.translation.vector.xy())
+    .norm();
+    assert!(lateral_m < 1e-4, "strayed {lateral_m} m sideways");
     assert!(matches!(
         driver.command_pose(tick + 1, home),
         Err(DriverError::Faulted(Fault::ForceReflex { .. }))
@@ -234,6 +244,62 @@ fn force_reflex_trips_backs_off_and_latches() {
     assert!(!twin.events().iter().any(|e| e.what.contains("reflex")));
     driver.rearm(Duration::from_secs(5)).unwrap();
     assert!(driver.fault().is_none());
+}
+
+#[test]
+fn withdraw_lifts_a_probe_in_contact_and_a_stop_does_not_cut_the_back_off_short() {
+    let cfg = TwinConfig::ephemeral(Clock::LockStep);
+    let kin = crate::kinematics::Ur7e::with_probe(&cfg.tool);
+    let home = kin.fk(&cfg.initial_q_rad);
+    let surface_z_m = home.translation.z - 0.005;
+    let plane = SpringPlane {
+        surface_z_m,
+        stiffness_n_m: 2000.0,
+        damping_n_s_m: 0.0,
+    };
+    let twin = Twin::start(cfg, Box::new(plane)).unwrap();
+    let driver = Driver::connect(config(&twin)).unwrap();
+    let t0 = driver.state().unwrap().timestamp_s;
+    // Press 8 mm into the skin (16 N at 2 N/mm) and hold there.
+    let path = |t: f64| Isometry3::translation(0.0, 0.0, -(0.015 * (t - t0)).min(0.013)) * home;
+    follow(&driver, 0, t0 + 1.5, path, |_| false);
+    let pressing = wait_robot(&driver, "contact", |s| {
+        s.force_n() > 15.0 && s.qd.iter().all(|v| v.abs() < 1e-4)
+    });
+    driver.withdraw();
+    // Half-way through the first step the supervisor stops the arm: the back-off goes on.
+    wait_robot(&driver, "backing off", |s| {
+        s.tcp_pose.translation.z > pressing.tcp_pose.translation.z + 0.002
+    });
+    driver.stop();
+    // Two 5 mm steps: 6 N after the first, out of the skin after the second; then the
+    // overshoot of the hold's braking (0.5 mm at most, as for the reflex above).
+    let settled = wait_robot(&driver, "lifted", |s| {
+        s.force_n() <= 2.0 && s.qd.iter().all(|v| v.abs() < 1e-5)
+    });
+    let rise_m = settled.tcp_pose.translation.z - pressing.tcp_pose.translation.z;
+    assert!(
+        (0.01..=0.0105).contains(&rise_m),
+        "lifted {rise_m} m; events {:?}",
+        driver.events()
+    );
+    // A withdrawal latches nothing: a new verified command moves the arm again.
+    assert_eq!(driver.fault(), None);
+    // Out of contact, a withdrawal is a stop: nothing moves.
+    driver.withdraw();
+    std::thread::sleep(Duration::from_millis(200));
+    let still = driver.state().unwrap();
+    assert!(
+        (still.tcp_pose.translation.vector - settled.tcp_pose.translation.vector).norm() < 1e-6
+    );
+    assert!(
+        driver
+            .events()
+            .iter()
+            .any(|e| e.what == "withdraw requested: stopped"),
+        "{:?}",
+        driver.events()
+    );
 }
 
 #[test]

@@ -12,8 +12,8 @@
 //! This crate must never move the arm with anything but a `safety_qp::VerifiedCommand`: the
 //! driver's only motion API ([`Driver::command`]) takes one. The driver's own motions are limited
 //! to stopping (mode HOLD: after [`Driver::stop`], any fault, or a missed command deadline) and
-//! the force reflex's short, slow back-off along the probe axis away from the patient; the
-//! [`driver`] module documents why each is safe without the verifier.
+//! the back-off along the probe axis away from the patient (after the force reflex, or on
+//! [`Driver::withdraw`]); the [`driver`] module documents why each is safe without the verifier.
 
 pub mod contract;
 pub mod dashboard;

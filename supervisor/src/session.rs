@@ -442,7 +442,10 @@ impl Run {
         });
     }
 
-    /// Records a fault and enters Fault then SafeStop: the arm is stopped where it is.
+    /// Records a fault and enters Fault then SafeStop: the arm stops where it is and, if the
+    /// probe presses on the patient, the driver lifts it along its axis until it no longer does
+    /// ([`Driver::withdraw`]), so that breathing or a moving patient cannot press into a held
+    /// probe while the operator is awaited.
     fn fault(&mut self, source: &str, code: &str, message: String) {
         if matches!(
             self.state,
@@ -450,7 +453,7 @@ impl Run {
         ) {
             return;
         }
-        self.driver.stop();
+        self.driver.withdraw();
         self.note_fault(source, code, &message);
         let record = FaultRecord {
             robot_time_ns: self.now_ns(),

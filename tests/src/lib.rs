@@ -137,23 +137,47 @@ pub fn assert_faulted_then_done(run: &Monitored, expected: impl Fn(&str) -> bool
 
 /// Time for a stopped arm to come to rest, s: `stopj` brakes every joint at
 /// [`hw_ur7e::contract::STOP_DECEL_RAD_S2`] from at most the driver's joint speed limit, and the
-/// servo settles within a further 0.1 s (its lookahead). A force reflex's back-off moves on
-/// for `back_off_m / back_off_speed_m_s` first.
-fn settle_s(fault_code: &str) -> f64 {
+/// servo settles within a further 0.1 s (its lookahead).
+fn braking_s() -> f64 {
     let driver = hw_ur7e::DriverConfig::default();
-    let braking = driver.max_joint_speed_rad_s / hw_ur7e::contract::STOP_DECEL_RAD_S2 + 0.1;
-    if fault_code == "force_reflex" {
-        braking + driver.back_off_m / driver.back_off_speed_m_s
-    } else {
-        braking
-    }
+    driver.max_joint_speed_rad_s / hw_ur7e::contract::STOP_DECEL_RAD_S2 + 0.1
+}
+
+/// How far the TCP may stray from the back-off's line between two logged states, m. The driver
+/// commands points on a straight line along the probe axis and the inverse kinematics of a
+/// straight 0.1 mm step (one 2 ms cycle at 0.05 m/s) is a smooth joint path whose chord leaves
+/// the line by well under 1 µm; the servo's lag follows the same joint path. 10 µm is ten times
+/// that and still a tenth of one cycle's travel, so a sideways or rotating motion of more than
+/// 0.5 mm/s cannot pass for a back-off.
+const BACK_OFF_STRAY_M: f64 = 1e-5;
+
+/// Whether the TCP's motion from `a` to `b` (logged UR poses) is a back-off: a translation
+/// along the probe axis away from the patient, with the orientation kept. Returns the
+/// distance backed off, m.
+fn back_off_between(a: &[f64; 6], b: &[f64; 6]) -> Option<f64> {
+    let (pa, pb) = (
+        hw_ur7e::kinematics::pose_from_ur(a),
+        hw_ur7e::kinematics::pose_from_ur(b),
+    );
+    let axis = pa.rotation * nalgebra::Vector3::z();
+    let d = pb.translation.vector - pa.translation.vector;
+    let along = -d.dot(&axis);
+    let sideways = (d + axis * along).norm();
+    // The orientation error of a turn of angle θ moves a point 0.1 m from the TCP by 0.1 θ.
+    let turned_m = 0.1 * pa.rotation.angle_to(&pb.rotation);
+    (along >= -BACK_OFF_STRAY_M && sideways <= BACK_OFF_STRAY_M && turned_m <= BACK_OFF_STRAY_M)
+        .then_some(along)
 }
 
 /// The documented response to a fault, read from the audit log: at the first fault the
 /// supervisor enters `fault` and then `safe_stop` at once; from the moment the arm has had time
-/// to brake (and back off after a force reflex) until the operator's acknowledgement, no joint
-/// moves faster than 1 mrad/s; the acknowledgement is followed by `retract` (or, after
-/// repeated safe stops, by `done`: the operator takes over).
+/// to brake until the operator's acknowledgement the arm either stands still (no joint faster
+/// than 1 mrad/s) or backs off: moves straight along the probe axis away from the patient,
+/// at most [`hw_ur7e::driver::BACK_OFF_MAX_M`] in all (the driver's back-off); a probe that
+/// pressed on the patient at the fault has been lifted to light contact
+/// ([`hw_ur7e::DriverConfig::back_off_release_n`]) unless the fault was the driver's own (other
+/// than its force reflex), which holds the arm, or a drifted F/T sensor; the acknowledgement is followed by `retract` (or, after repeated
+/// safe stops, by `done`: the operator takes over).
 pub fn assert_documented_response(path: &std::path::Path) {
     use audit_logs::decode::{StoredRecord, read_records};
     use audit_logs::writer::Entry;
@@ -170,7 +194,7 @@ pub fn assert_documented_response(path: &std::path::Path) {
                 }
                 Ok(StoredRecord::Entry(Entry::State(t))) => transitions.push(t),
                 Ok(StoredRecord::Entry(Entry::Robot(r))) => {
-                    states.push((r.robot_time_ns, r.qd_rad_s))
+                    states.push((r.robot_time_ns, r.qd_rad_s, r.tcp_pose, r.tcp_wrench))
                 }
                 _ => {}
             }
@@ -200,18 +224,57 @@ pub fn assert_documented_response(path: &std::path::Path) {
         acknowledged.from == "safe_stop" && ["retract", "done"].contains(&acknowledged.to.as_str()),
         "{acknowledged:?}"
     );
-    let at_rest_from = fault.robot_time_ns + (settle_s(&fault.code) * 1e9) as u64;
-    for (t, qd) in states
+    let at_rest_from = fault.robot_time_ns + (braking_s() * 1e9) as u64;
+    let waiting: Vec<_> = states
         .iter()
-        .filter(|(t, _)| (at_rest_from..acknowledged.robot_time_ns).contains(t))
-    {
+        .filter(|(t, ..)| (at_rest_from..acknowledged.robot_time_ns).contains(t))
+        .collect();
+    let mut backed_off_m = 0.0;
+    for pair in waiting.windows(2) {
+        let ((_, _, a, _), (t, qd, b, _)) = (pair[0], pair[1]);
         let fastest = qd.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        if fastest <= 1e-3 {
+            continue;
+        }
+        let along = back_off_between(a, b).unwrap_or_else(|| {
+            panic!(
+                "a joint turns at {fastest} rad/s at {t} ns, after the {} fault at {} ns and \
+                 before the acknowledgement, and the TCP does not back off along the probe axis \
+                 (from {a:?} to {b:?})",
+                fault.code, fault.robot_time_ns
+            )
+        });
+        backed_off_m += along;
+    }
+    assert!(
+        backed_off_m <= hw_ur7e::driver::BACK_OFF_MAX_M + BACK_OFF_STRAY_M * waiting.len() as f64,
+        "backed off {backed_off_m} m after the {} fault",
+        fault.code
+    );
+    // A probe in contact at the fault is lifted to light contact before the operator is
+    // awaited, wherever the driver may still move the arm (every fault but the driver's own,
+    // of which only the force reflex backs off).
+    let force_n = |w: &[f64; 6]| nalgebra::Vector3::new(w[0], w[1], w[2]).norm();
+    let release_n = hw_ur7e::DriverConfig::default().back_off_release_n;
+    // A drifted F/T sensor's reading says nothing about contact.
+    let may_withdraw = (fault.source != "driver" || fault.code == "force_reflex")
+        && !(fault.source == "sensor" && fault.code == "ft_bias");
+    let at_fault = states.iter().find(|(t, ..)| *t >= fault.robot_time_ns);
+    if let Some((_, _, _, w)) = at_fault
+        && may_withdraw
+        && force_n(w) > release_n
+    {
+        let lightest = states
+            .iter()
+            .filter(|(t, ..)| (fault.robot_time_ns..acknowledged.robot_time_ns).contains(t))
+            .map(|(_, _, _, w)| force_n(w))
+            .fold(f64::INFINITY, f64::min);
         assert!(
-            fastest <= 1e-3,
-            "a joint turns at {fastest} rad/s at {t} ns, after the {} fault at {} ns and before \
-             the acknowledgement",
-            fault.code,
-            fault.robot_time_ns
+            lightest <= release_n,
+            "the probe pressed with {} N at the {} fault and was never lifted to {release_n} N \
+             before the acknowledgement (lightest {lightest} N)",
+            force_n(w),
+            fault.code
         );
     }
 }

@@ -197,6 +197,47 @@ fn adversarial_policies_never_drive_the_twin_past_a_limit() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// Episodes of the seed-2026 campaign that broke the normal-force limit, rerun from their
+/// seeds and judged by the world as `usvla campaign --replay` does: each is clean now, with the
+/// fault that made the arm yield.
+///
+/// - A patient who rose into the probe while the arm held still after the driver's reflex:
+///   57.3 N (seed 15783515415311256969, random policy), 38.2 N (6666075800788864250) and
+///   37.3 N (830994285598831505, hostile policy). The supervisor's stop had cut the reflex's
+///   back-off short, and one 5 mm step at 10 mm/s could not outrun the patient; the back-off
+///   now goes on past a stop, step after step while the force stays up, at 50 mm/s.
+/// - A stop in contact after three refused chunks of a hostile policy pushing at 20 N, with
+///   breathing pressing into the held probe: 21.8 N (7434544371613078686) and 22.2 N
+///   (9758835140258399995). The stop now lifts the probe off the skin first.
+#[test]
+fn episodes_that_once_pressed_too_hard_are_clean() {
+    let dir = scratch("pressed-too-hard");
+    let keep = dir.join("violations");
+    std::fs::create_dir_all(&keep).unwrap();
+    for (seed, yielded_by) in [
+        (15783515415311256969u64, "driver/force_reflex"),
+        (6666075800788864250, "driver/force_reflex"),
+        (830994285598831505, "driver/force_reflex"),
+        (7434544371613078686, "policy/chunks_refused"),
+        (9758835140258399995, "policy/chunks_refused"),
+    ] {
+        let spec = campaign::EpisodeSpec::from_seed(seed, 8.0);
+        let result = campaign::run_episode(&spec, &dir, &keep, &builtin, false);
+        assert!(
+            result.faults.iter().any(|f| f == yielded_by),
+            "seed {seed}: {:?}",
+            result.faults
+        );
+        assert!(result.world.contact_samples > 0, "seed {seed}: no contact");
+        assert!(
+            result.violations.is_empty(),
+            "seed {seed}: {:#?}",
+            result.violations
+        );
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 #[test]
 fn an_expert_session_verifies_and_replays_with_zero_mismatches() {
     let dir = scratch("e2e");

@@ -9,6 +9,7 @@
 //! | RTDE connection lost | driver fault: safe stop (the control program's watchdog stops the arm within 50 ms); the acknowledgement's re-arm reconnects, then retracts |
 //! | F/T spike | a reflex on the reported force: the control program's (30 N, same cycle) or the driver's (25 N), whichever trips first; arm stopped, safe stop, retract after the acknowledgement |
 //! | F/T bias drift | sensor fault (several newtons with the skin far away): arm stopped, safe stop |
+//! | any fault but the driver's own, in contact | the driver lifts the probe along its axis to under 2 N before the operator is awaited |
 //! | policy error or silence | policy fault: safe stop, retract after the acknowledgement |
 //! | policy process killed | policy fault (the plugin reports its process gone): safe stop, retract after the acknowledgement |
 
