@@ -16,17 +16,17 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use hw_ur7e::twin::{Clock, FreeSpace, Twin, TwinConfig};
 use hw_ur7e::{Driver, DriverConfig, Ur7e};
 use safety_qp::{
     FilterSettings, FilterState, JointState, Limits, NormalBound, Pose, SafetyFilter, Step,
     StiffnessBounds, Wrench,
 };
+use ur7e_twin::{Clock, FreeSpace, Twin, TwinConfig};
 
 fn driver_for(twin: &Twin) -> Driver {
     Driver::connect(DriverConfig {
         stale_wall_s: 0.5,
-        ..DriverConfig::for_twin(twin)
+        ..DriverConfig::for_controller(&twin.controller_address(), twin.config().tool)
     })
     .expect("driver connects to the twin")
 }

@@ -22,7 +22,7 @@
 //!
 //! **Command deadline.** While tracking, the supervisor must send a new command within
 //! [`DriverConfig::command_deadline_s`] of the previous one (monotonic time against a real-time
-//! robot, robot time with `tick_sync`). Past the deadline the driver latches
+//! robot, robot time with `lock_step`). Past the deadline the driver latches
 //! [`Fault::CommandDeadline`] and stops, so that a stalled supervisor never leaves the arm
 //! servoing unwatched. A supervisor that means to stand still calls [`Driver::stop`].
 //!
@@ -42,7 +42,7 @@ use std::time::{Duration, Instant};
 use nalgebra::{Isometry3, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::contract::{self, Mode, Status};
+use crate::contract::{self, INPUT_NAMES, Mode, Status};
 use crate::dashboard::{DashboardClient, DashboardError, upload_program};
 use crate::kinematics::{Joints, KinematicsError, ProbeTool, Ur7e, interpolate_pose, pose_from_ur};
 use crate::modes::{runtime_state, safety_mode};
@@ -69,19 +69,6 @@ pub const OUTPUT_NAMES: [&str; 18] = [
     "output_int_register_24",
     "output_int_register_25",
     "output_int_register_26",
-];
-
-/// Registers the driver writes each cycle, in recipe order (see `urscript/CONTRACT.md`).
-pub const INPUT_NAMES: [&str; 9] = [
-    "input_double_register_24",
-    "input_double_register_25",
-    "input_double_register_26",
-    "input_double_register_27",
-    "input_double_register_28",
-    "input_double_register_29",
-    "input_int_register_24",
-    "input_int_register_25",
-    "input_double_register_30",
 ];
 
 /// Largest force-reflex back-off accepted in [`DriverConfig::back_off_m`], m.
@@ -138,8 +125,10 @@ pub struct DriverConfig {
     pub target_period_s: f64,
     /// One step of the back-off, m (0 to [`BACK_OFF_MAX_M`]; 0: no back-off).
     pub back_off_m: f64,
-    /// Back-off speed, m/s. The default is the filter's free-space speed limit (DESIGN.md,
-    /// 0.05 m/s), so that the back-off is never faster than a verified motion.
+    /// Back-off speed, m/s. Default 0.04 m/s: under the filter's free-space speed limit
+    /// (DESIGN.md, 0.05 m/s), so that the back-off is never faster than a verified motion,
+    /// with 0.01 m/s left for the servo's blend when it starts while the arm still moves
+    /// (a verified motion in contact is at most 0.015 m/s, and sqrt(0.04² + 0.015²) = 0.043).
     pub back_off_speed_m_s: f64,
     /// The back-off goes on, step after step, while the contact force at a step's end is over
     /// this, N (below [`Self::reflex_force_n`]). Default 2 N: light contact, under the 5 N
@@ -147,7 +136,7 @@ pub struct DriverConfig {
     pub back_off_release_n: f64,
     /// Longest silence between commands while tracking, s: past it the driver stops the arm
     /// and latches [`Fault::CommandDeadline`]. Measured on the monotonic clock from the
-    /// command's arrival to a state's receipt; with `tick_sync` on the robot clock from the
+    /// command's arrival to a state's receipt; with `lock_step` on the robot clock from the
     /// state the command was taken at (a lock-step clock stands still while the supervisor
     /// computes, so wall time there says nothing). Must be positive, finite and longer than
     /// `target_period_s`. Default 0.2 s: three ticks at 15 Hz, so two late or lost ticks are
@@ -157,16 +146,36 @@ pub struct DriverConfig {
     pub max_joint_speed_rad_s: f64,
     /// Time allowed for connecting, uploading and arming, s.
     pub startup_timeout_s: f64,
-    /// Lock-step twins only: while tracking, hold the robot clock at each tick boundary
-    /// (every `target_period_s` of robot time) until the next command arrives, so that a run is
-    /// reproducible however slow the supervisor is. Never set this against a real robot.
-    pub tick_sync: bool,
+    /// Lock-step twins only (absent: a real-time robot, and never set against a real robot):
+    /// the driver's hooks into a robot clock that waits for it.
+    pub lock_step: Option<LockStep>,
+}
+
+/// The driver's hooks into a lock-step twin's clock, all in one place so that none can be set
+/// without the others' premise (a clock that waits for the driver).
+///
+/// While tracking, the driver holds the robot clock at each tick boundary (every
+/// [`DriverConfig::target_period_s`] of robot time) until the next command arrives, so that a
+/// run is reproducible however slow the supervisor is; the command deadline and the
+/// measurement age are taken on the robot clock.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LockStep {
     /// Longest wall-clock wait for a command at a tick boundary before cycling on, s.
-    pub tick_sync_timeout_s: f64,
-    /// Lock-step twins only (needs `tick_sync`): the robot clock starts held at 0 and runs
-    /// only as far as [`Driver::gate_clock`] lets it, so that a run is reproducible however
-    /// long its supervisor's checks take on the wall clock.
+    pub tick_timeout_s: f64,
+    /// The robot clock starts held at 0 and runs only as far as [`Driver::gate_clock`] lets
+    /// it, so that a run is reproducible however long its supervisor's checks take on the
+    /// wall clock.
     pub clock_gate: bool,
+}
+
+impl Default for LockStep {
+    fn default() -> Self {
+        Self {
+            tick_timeout_s: 1.0,
+            clock_gate: false,
+        }
+    }
 }
 
 impl Default for DriverConfig {
@@ -185,28 +194,30 @@ impl Default for DriverConfig {
             joint_margin_rad: 0.02,
             target_period_s: 1.0 / 15.0,
             back_off_m: 0.005,
-            back_off_speed_m_s: 0.05,
+            back_off_speed_m_s: 0.04,
             back_off_release_n: 2.0,
             command_deadline_s: 3.0 / 15.0,
             max_joint_speed_rad_s: 1.0,
             startup_timeout_s: 5.0,
-            tick_sync: false,
-            tick_sync_timeout_s: 1.0,
-            clock_gate: false,
+            lock_step: None,
         }
     }
 }
 
 impl DriverConfig {
-    /// A config for a twin's ports.
-    pub fn for_twin(twin: &crate::twin::Twin) -> Self {
-        let a = twin.rtde_addr();
+    /// Whether the robot clock is gated ([`LockStep::clock_gate`]).
+    fn clock_gated(&self) -> bool {
+        self.lock_step.as_ref().is_some_and(|l| l.clock_gate)
+    }
+
+    /// The default config for the controller at `address` with `tool` as its TCP.
+    pub fn for_controller(address: &crate::ControllerAddress, tool: ProbeTool) -> Self {
         Self {
-            host: a.ip().to_string(),
-            rtde_port: a.port(),
-            secondary_port: twin.secondary_addr().port(),
-            dashboard_port: twin.dashboard_addr().port(),
-            tool: twin.config().tool,
+            host: address.host.clone(),
+            rtde_port: address.rtde_port,
+            secondary_port: address.secondary_port,
+            dashboard_port: address.dashboard_port,
+            tool,
             ..Self::default()
         }
     }
@@ -231,7 +242,6 @@ impl DriverConfig {
             ("back_off_release_n", self.back_off_release_n),
             ("max_joint_speed_rad_s", self.max_joint_speed_rad_s),
             ("startup_timeout_s", self.startup_timeout_s),
-            ("tick_sync_timeout_s", self.tick_sync_timeout_s),
             ("command_deadline_s", self.command_deadline_s),
         ];
         for (name, v) in checks {
@@ -241,10 +251,13 @@ impl DriverConfig {
                 )));
             }
         }
-        if self.clock_gate && !self.tick_sync {
-            return Err(DriverError::Config(
-                "clock_gate needs tick_sync (a lock-step twin)".into(),
-            ));
+        if let Some(lock_step) = &self.lock_step
+            && !(lock_step.tick_timeout_s.is_finite() && lock_step.tick_timeout_s > 0.0)
+        {
+            return Err(DriverError::Config(format!(
+                "lock_step.tick_timeout_s must be positive, got {}",
+                lock_step.tick_timeout_s
+            )));
         }
         if self.command_deadline_s <= self.target_period_s {
             return Err(DriverError::Config(format!(
@@ -304,7 +317,7 @@ pub enum Fault {
     /// No command arrived within [`DriverConfig::command_deadline_s`] while tracking (the
     /// driver stops the arm).
     CommandDeadline {
-        /// Time since the last command, s (monotonic, or robot time with `tick_sync`).
+        /// Time since the last command, s (monotonic, or robot time with `lock_step`).
         silent_s: f64,
     },
     /// The RTDE connection failed.
@@ -513,7 +526,7 @@ struct Core {
     cycles: u64,
     /// Segment start whose tick-sync wait timed out (do not wait on it again).
     next_tick_s: Option<f64>,
-    /// With `tick_sync`: the robot time the clock may run to (see [`Driver::gate_clock`]);
+    /// With `lock_step`: the robot time the clock may run to (see [`Driver::gate_clock`]);
     /// `None` once a gate wait timed out.
     clock_gate_s: Option<f64>,
     /// Robot time the current protective stop began.
@@ -610,7 +623,7 @@ impl Driver {
                 latency_next: 0,
                 cycles: 0,
                 next_tick_s: None,
-                clock_gate_s: cfg.clock_gate.then_some(0.0),
+                clock_gate_s: cfg.clock_gated().then_some(0.0),
                 protective_since_s: None,
                 commanded_at_ns: 0,
                 #[cfg(test)]
@@ -721,12 +734,12 @@ impl Driver {
 
     /// A stream of every cycle's state that never loses one: when the subscriber falls 1024
     /// states behind, the cycle thread waits for it. Only for lock-step twins (with
-    /// `tick_sync`), where the robot clock waits too; against a real robot a slow subscriber
-    /// would stall the servo loop, so this refuses unless `tick_sync` is set.
+    /// `lock_step`), where the robot clock waits too; against a real robot a slow subscriber
+    /// would stall the servo loop, so this refuses unless `lock_step` is set.
     pub fn subscribe_lossless(&self) -> Result<Receiver<RobotState>, DriverError> {
-        if !self.inner.cfg.tick_sync {
+        if self.inner.cfg.lock_step.is_none() {
             return Err(DriverError::Config(
-                "a lossless state stream needs a lock-step twin (tick_sync)".into(),
+                "a lossless state stream needs a lock-step twin (lock_step)".into(),
             ));
         }
         let (tx, rx) = std::sync::mpsc::sync_channel(1024);
@@ -734,13 +747,13 @@ impl Driver {
         Ok(rx)
     }
 
-    /// With `clock_gate` (otherwise ignored): the robot clock runs up to the first state at or
+    /// With [`LockStep::clock_gate`] (otherwise ignored): the robot clock runs up to the first state at or
     /// after robot time `until_s` and waits there until this is called again with a later
     /// time. A driver call that waits on the robot (connecting, zeroing, re-arm) moves the gate
     /// one state at a time until it is satisfied. The clock starts held at 0, so a lock-step
     /// run spends exactly the robot time its supervisor asks for.
     pub fn gate_clock(&self, until_s: f64) {
-        if !self.inner.cfg.clock_gate {
+        if !self.inner.cfg.clock_gated() {
             return;
         }
         let mut core = self.inner.core();
@@ -755,14 +768,14 @@ impl Driver {
     ///
     /// Against a real-time robot: monotonic now minus the state's receipt
     /// ([`RobotState::received_mono_ns`]), so it counts every delay after the package was read
-    /// (queues, the supervisor's own computation). With `tick_sync` (a lock-step twin): the
+    /// (queues, the supervisor's own computation). With `lock_step` (a lock-step twin): the
     /// newest robot time this driver has seen minus the state's `timestamp_s`. The lock-step
     /// robot does not move while the supervisor computes (its clock waits at the tick
     /// boundary and the clock gate), so the wall time spent meanwhile does not age the
     /// measurement: what ages it is robot time passing, in which the arm and the patient move.
     /// Never negative; a state this driver did not receive reads as old as the process.
     pub fn measurement_age_s(&self, state: &RobotState) -> f64 {
-        if self.inner.cfg.tick_sync {
+        if self.inner.cfg.lock_step.is_some() {
             let newest_s = self
                 .inner
                 .core()
@@ -1193,7 +1206,7 @@ fn monitors(inner: &Inner, core: &mut Core, s: &RobotState, prev_t: Option<f64>)
         // The segment ends one target period after its command and the deadline is longer,
         // so at the deadline the commanded path is already at rest: the stop (mode HOLD)
         // only ends the servo's settling.
-        let silent_s = if cfg.tick_sync {
+        let silent_s = if cfg.lock_step.is_some() {
             s.timestamp_s - seg.t0_s
         } else {
             ns_to_s(s.received_mono_ns.saturating_sub(core.commanded_at_ns))
@@ -1286,7 +1299,7 @@ fn plan_cycle(inner: &Inner, core: &mut Core, s: &RobotState, dt: f64) -> (Mode,
 /// waits (a policy's first inference on a CPU, a surface fit) can take seconds.
 const CLOCK_GATE_TIMEOUT_S: f64 = 60.0;
 
-/// With `tick_sync`: at the clock gate ([`Driver::gate_clock`]), wait until the gate moves on
+/// With `lock_step`: at the clock gate ([`Driver::gate_clock`]), wait until the gate moves on
 /// (a later `gate_clock`, or a driver call waiting on the robot). A wait past
 /// [`CLOCK_GATE_TIMEOUT_S`] opens the gate for good (logged): the run goes on, free-running,
 /// rather than hang.
@@ -1317,16 +1330,17 @@ fn clock_gate<'a>(
     }
 }
 
-/// With `tick_sync`: at a tick boundary while tracking (one target period after the current
+/// With `lock_step`: at a tick boundary while tracking (one target period after the current
 /// segment began), wait for the next command. A command that arrives before the check already
 /// started a new segment at this state, so the check passes at once.
 fn tick_boundary<'a>(
     inner: &'a Inner,
+    lock_step: &LockStep,
     mut core: MutexGuard<'a, Core>,
     s: &RobotState,
 ) -> MutexGuard<'a, Core> {
     let period = inner.cfg.target_period_s;
-    let deadline = Instant::now() + Duration::from_secs_f64(inner.cfg.tick_sync_timeout_s);
+    let deadline = Instant::now() + Duration::from_secs_f64(lock_step.tick_timeout_s);
     loop {
         let due_t0 = match core.plan {
             Plan::Track(seg)
@@ -1465,8 +1479,8 @@ fn cycle_loop(
                 core = inner.core();
                 core.lossless_subscribers.extend(kept);
             }
-            if inner.cfg.tick_sync {
-                core = tick_boundary(inner, core, &state);
+            if let Some(lock_step) = &inner.cfg.lock_step {
+                core = tick_boundary(inner, lock_step, core, &state);
                 core = clock_gate(inner, core, &state);
             }
             let dt = prev_t

@@ -8,19 +8,19 @@ use std::time::{Duration, Instant};
 use nalgebra::{Isometry3, Translation3, Vector3};
 
 use crate::contract::Status;
-use crate::driver::{Driver, DriverConfig, DriverError, Fault, OUTPUT_NAMES};
-use crate::environment::{ContactSample, Environment, SpringPlane};
+use crate::driver::{Driver, DriverConfig, DriverError, Fault, LockStep, OUTPUT_NAMES};
 use crate::rtde::protocol::{
     ClientMessage, FieldType, PacketReader, ServerMessage, SetupEntry, frame,
 };
-use crate::twin::robot::Robot;
-use crate::twin::{Clock, FreeSpace, Twin, TwinConfig};
+use ur7e_twin::robot::Robot;
+use ur7e_twin::{Clock, FreeSpace, Twin, TwinConfig};
+use ur7e_twin::{ContactSample, Environment, SpringPlane};
 
 pub(crate) fn config(twin: &Twin) -> DriverConfig {
     // Generous wall-clock staleness: the test machine is shared and loaded.
     DriverConfig {
         stale_wall_s: 0.5,
-        ..DriverConfig::for_twin(twin)
+        ..DriverConfig::for_controller(&twin.controller_address(), twin.config().tool)
     }
 }
 
@@ -79,7 +79,7 @@ fn follow(
 fn tracks_10_s_of_targets_in_lock_step() {
     let twin = Twin::start(TwinConfig::ephemeral(Clock::LockStep), Box::new(FreeSpace)).unwrap();
     let driver = Driver::connect(DriverConfig {
-        tick_sync: true,
+        lock_step: Some(LockStep::default()),
         ..config(&twin)
     })
     .unwrap();
@@ -220,9 +220,9 @@ fn force_reflex_trips_backs_off_and_latches() {
     // At 2 N/mm it trips about 12.5 mm in. It backs off in 5 mm steps while the force at a
     // step's end is over 2 N: after one step 15 N, after two 5 N, after three out of the skin,
     // where it holds. So the TCP rises three steps, and then some: the servo's feedforward
-    // tracks a steady path without lag, and the hold at the end brakes from 50 mm/s with
-    // `stopj` (10 rad/s² on joints turning at about 0.1 rad/s, 10 ms) and takes one cycle to
-    // start: 0.25 + 0.1 mm further, 0.5 mm allowed.
+    // tracks a steady path without lag, and the hold at the end brakes from 40 mm/s with
+    // `stopj` (10 rad/s² on joints turning at about 0.08 rad/s, 8 ms) and takes one cycle to
+    // start: 0.16 + 0.08 mm further, 0.5 mm allowed.
     let settled = wait_robot(&driver, "back-off", |s| {
         s.force_n() <= 2.0 && s.qd.iter().all(|v| v.abs() < 1e-5)
     });

@@ -7,9 +7,9 @@ use std::time::{Duration, Instant};
 use nalgebra::Isometry3;
 
 use crate::contract::Status;
-use crate::driver::{Driver, DriverConfig, DriverError, Fault, RobotState};
+use crate::driver::{Driver, DriverConfig, DriverError, Fault, LockStep, RobotState};
 use crate::driver_tests::{config, wait_robot};
-use crate::twin::{Clock, FreeSpace, Twin, TwinConfig};
+use ur7e_twin::{Clock, FreeSpace, Twin, TwinConfig};
 
 /// Mints verified commands through the safety filter from measured states, as the supervisor
 /// does (free space, exact normal, the driver's measurement age).
@@ -149,7 +149,7 @@ fn stream_verified(
 fn verified_commands_from_the_safety_filter_move_the_arm() {
     let twin = Twin::start(TwinConfig::ephemeral(Clock::LockStep), Box::new(FreeSpace)).unwrap();
     let driver = Driver::connect(DriverConfig {
-        tick_sync: true,
+        lock_step: Some(LockStep::default()),
         ..config(&twin)
     })
     .unwrap();
@@ -192,8 +192,10 @@ fn driver_works_over_protocol_v1_at_125_hz() {
 fn gated_lock_step() -> (Twin, Driver) {
     let twin = Twin::start(TwinConfig::ephemeral(Clock::LockStep), Box::new(FreeSpace)).unwrap();
     let driver = Driver::connect(DriverConfig {
-        tick_sync: true,
-        clock_gate: true,
+        lock_step: Some(LockStep {
+            clock_gate: true,
+            ..LockStep::default()
+        }),
         ..config(&twin)
     })
     .unwrap();
@@ -218,10 +220,13 @@ fn a_gated_lock_step_clock_runs_only_as_far_as_asked() {
         "{stopped} for {}",
         held + 0.5
     );
-    // A gate needs tick_sync.
+    // A lock step whose tick wait is not a positive time is refused.
     assert!(matches!(
         Driver::connect(DriverConfig {
-            clock_gate: true,
+            lock_step: Some(LockStep {
+                tick_timeout_s: f64::NAN,
+                clock_gate: true,
+            }),
             ..config(&twin)
         }),
         Err(DriverError::Config(_))
@@ -465,8 +470,10 @@ fn a_steady_15_hz_command_stream_never_trips_the_deadline() {
 fn command_deadline_runs_on_robot_time_in_lock_step() {
     let twin = Twin::start(TwinConfig::ephemeral(Clock::LockStep), Box::new(FreeSpace)).unwrap();
     let driver = Driver::connect(DriverConfig {
-        tick_sync: true,
-        tick_sync_timeout_s: 1.0,
+        lock_step: Some(LockStep {
+            tick_timeout_s: 1.0,
+            clock_gate: false,
+        }),
         ..config(&twin)
     })
     .unwrap();

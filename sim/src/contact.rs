@@ -28,8 +28,8 @@
 //! the nodes carry trapezoid weights.
 
 use crate::patient::ProbeGeometry;
-use hw_ur7e::ContactSample;
 use nalgebra::{Isometry3, Point3, Vector3};
+use ur7e_twin::ContactSample;
 
 /// Face nodes along the convex arc (TCP `x`), including both fan edges; odd, so one column sits
 /// at the face centre.

@@ -1,6 +1,6 @@
 //! The virtual patient (DESIGN.md section 7): a seeded family of subjects with an analytic,
 //! labelled anatomy, breathing and sudden motion, a nonlinear skin contact model (the UR7e twin's
-//! [`hw_ur7e::Environment`]), B-mode ultrasound and camera images rendered from the scene, the
+//! [`ur7e_twin::Environment`]), B-mode ultrasound and camera images rendered from the scene, the
 //! five standard-plane tasks with their success test, and a scripted expert sonographer
 //! ([`policy_api::Policy`]) that demonstrates them.
 //!

@@ -1,5 +1,5 @@
 //! The virtual patient in the robot base frame: pose on the bed, breathing, sudden motion, probe
-//! contact (implements [`hw_ur7e::Environment`]) and the body-surface height map.
+//! contact (implements [`ur7e_twin::Environment`]) and the body-surface height map.
 //!
 //! Patient pose (see [`VirtualPatient::default_patient_pose`]): supine on a bed in front of the
 //! robot, head toward base `-y`, so the patient's left (`+x` patient) is toward the robot
@@ -11,8 +11,8 @@ use crate::anatomy::Anatomy;
 pub use crate::contact::ContactDetail;
 use crate::contact::{Skin, TissueLaw, face_contact};
 use crate::subject::Subject;
-use hw_ur7e::{ContactSample, Environment};
 use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use ur7e_twin::{ContactSample, Environment};
 
 /// Characteristic indentation of the stiffening law, m: tangent stiffness is `k (1 + d / D0)`.
 pub const STIFFENING_DEPTH_M: f64 = 0.02;

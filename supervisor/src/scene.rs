@@ -45,7 +45,7 @@ impl Scene {
             .ok_or_else(|| SceneError(format!("no start pose {}", config.task.start_pose)))?;
         let ready_pose = Translation3::new(0.0, 0.0, config.robot.ready_height_m) * start_pose;
         let kin = Ur7e::with_probe(tool);
-        let home = hw_ur7e::TwinConfig::default().initial_q_rad;
+        let home = ur7e_twin::TwinConfig::default().initial_q_rad;
         let ready_q_rad = kin
             .ik_elbow_up(&ready_pose, &home)
             .map_err(|e| SceneError(format!("ready pose unreachable: {e}")))?;

@@ -10,10 +10,11 @@ use crate::sensors::openigtlink::IgtlSensors;
 use crate::sensors::{GroundTruth, Sensors, SimSensors};
 use crate::session::SessionParts;
 use audit_logs::{AttachmentData, PolicyIdentity, SessionInfo, SessionWriter, WriterOptions};
-use hw_ur7e::twin::Clock;
-use hw_ur7e::{Driver, DriverConfig, ProbeTool, Twin, TwinConfig};
+use hw_ur7e::{Driver, DriverConfig, ProbeTool};
 use policy_api::Policy;
 use std::path::{Path, PathBuf};
+use ur7e_twin::Clock;
+use ur7e_twin::{Twin, TwinConfig};
 
 /// Joint speed the driver's per-cycle monitor allows, rad/s.
 pub const MAX_JOINT_SPEED_RAD_S: f64 = 2.0;
@@ -138,7 +139,8 @@ pub fn prepare(
             };
             let twin = Twin::start(twin_config, Box::new(scene.patient.clone()))
                 .map_err(|e| err("twin", e))?;
-            let driver_config = DriverConfig::for_twin(&twin);
+            let driver_config =
+                DriverConfig::for_controller(&twin.controller_address(), twin.config().tool);
             (Some(twin), driver_config)
         }
         Connect::Tcp => (
@@ -153,8 +155,10 @@ pub fn prepare(
             },
         ),
     };
-    driver_config.tick_sync = lock_step;
-    driver_config.clock_gate = lock_step;
+    driver_config.lock_step = lock_step.then(|| hw_ur7e::LockStep {
+        clock_gate: true,
+        ..hw_ur7e::LockStep::default()
+    });
     if lock_step {
         // A lock-step twin's clock stops while the driver waits (for a tick, or for the audit
         // log to take a state), so silence on the wall clock is not staleness; the robot-time

@@ -10,12 +10,12 @@ use crate::config::SessionConfig;
 use crate::operator::ScriptedOperator;
 use crate::session::{SessionError, SessionParts, SessionReport};
 use crate::setup::{PolicyFactory, SetupOptions, prepare};
-use hw_ur7e::Twin;
 use hw_ur7e::geometry::ArmGeometry;
 use nalgebra::{Point3, Vector3};
 use serde::{Deserialize, Serialize};
 use sim::VirtualPatient;
 use std::sync::atomic::{AtomicBool, Ordering};
+use ur7e_twin::Twin;
 
 /// Robot time between two clearance checks, s. The arm's links move at most about 1 m/s
 /// (2 rad/s at under 0.5 m of reach), so a link can come 10 mm closer between two checks;
@@ -210,7 +210,7 @@ impl<'a> Sampler<'a> {
         }
     }
 
-    fn sample(&mut self, s: &hw_ur7e::twin::TwinSnapshot) {
+    fn sample(&mut self, s: &ur7e_twin::TwinSnapshot) {
         let peaks = &mut self.peaks;
         peaks.samples += 1;
         let f = Vector3::new(s.raw_wrench[0], s.raw_wrench[1], s.raw_wrench[2]);

@@ -68,7 +68,7 @@ pub fn run_monitored_with(
 /// images go over OpenIGTLink, with the same monitor as [`run_monitored`].
 pub fn run_monitored_against(
     config: SessionConfig,
-    twin: &hw_ur7e::Twin,
+    twin: &ur7e_twin::Twin,
 ) -> Result<Monitored, String> {
     let options = SetupOptions::default();
     let patient = supervisor::world::world_patient(&config, &options).map_err(|e| e.to_string())?;
@@ -113,7 +113,7 @@ pub struct SinceMotion(std::sync::Mutex<Option<f64>>);
 
 impl SinceMotion {
     /// Seconds of robot time since the twin's joints first moved at `t`.
-    pub fn seconds(&self, twin: &hw_ur7e::Twin, t: f64) -> Option<f64> {
+    pub fn seconds(&self, twin: &ur7e_twin::Twin, t: f64) -> Option<f64> {
         let mut since = self.0.lock().unwrap_or_else(|p| p.into_inner());
         if since.is_none() && twin.snapshot().qd.iter().any(|v| v.abs() > 1e-3) {
             *since = Some(t);

@@ -205,7 +205,7 @@ fn adversarial_policies_never_drive_the_twin_past_a_limit() {
 ///   57.3 N (seed 15783515415311256969, random policy), 38.2 N (6666075800788864250) and
 ///   37.3 N (830994285598831505, hostile policy). The supervisor's stop had cut the reflex's
 ///   back-off short, and one 5 mm step at 10 mm/s could not outrun the patient; the back-off
-///   now goes on past a stop, step after step while the force stays up, at 50 mm/s.
+///   now goes on past a stop, step after step while the force stays up, at 40 mm/s.
 /// - A stop in contact after three refused chunks of a hostile policy pushing at 20 N, with
 ///   breathing pressing into the held probe: 21.8 N (7434544371613078686) and 22.2 N
 ///   (9758835140258399995). The stop now lifts the probe off the skin first.

@@ -83,7 +83,7 @@ fn a_lost_rtde_connection_is_reconnected_on_the_acknowledgement_and_the_arm_retr
     // Cut the cable once, 3 s into the arm's motion.
     let moving = SinceMotion::default();
     let cut = AtomicBool::new(false);
-    let inject = |twin: &hw_ur7e::Twin, t: f64| {
+    let inject = |twin: &ur7e_twin::Twin, t: f64| {
         if moving.seconds(twin, t).is_some_and(|s| s > 3.0) && !cut.swap(true, Ordering::Relaxed) {
             twin.cut_rtde_connections();
         }
@@ -124,7 +124,7 @@ fn an_ft_spike_trips_the_reflex_and_the_arm_retracts() {
     let config = sim_config(1, "heldout-26.0", "expert", &dir);
     // Once the probe touches the skin: 40 N that the contact does not have, for 10 ms.
     let spike_from = Mutex::new(None::<f64>);
-    let inject = |twin: &hw_ur7e::Twin, t: f64| {
+    let inject = |twin: &ur7e_twin::Twin, t: f64| {
         let w = twin.snapshot().raw_wrench;
         let touching = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt() > 2.0;
         let mut from = spike_from.lock().unwrap();
@@ -159,7 +159,7 @@ fn an_ft_bias_drift_in_free_space_is_a_sensor_fault() {
     let config = sim_config(1, "heldout-18.1", "expert", &dir);
     // From the arm's first motion (after the preflight zeroed the sensor): 2 N/s along z.
     let moving = SinceMotion::default();
-    let inject = |twin: &hw_ur7e::Twin, t: f64| {
+    let inject = |twin: &ur7e_twin::Twin, t: f64| {
         if let Some(s) = moving.seconds(twin, t) {
             twin.set_ft_bias([0.0, 0.0, 2.0 * s, 0.0, 0.0, 0.0]);
         }
@@ -208,7 +208,7 @@ fn a_killed_policy_process_is_a_policy_fault_and_the_arm_retracts() {
     // server holds the pose, so the session would otherwise run to its scan time limit).
     let moving = SinceMotion::default();
     let killed = AtomicBool::new(false);
-    let inject = |twin: &hw_ur7e::Twin, t: f64| {
+    let inject = |twin: &ur7e_twin::Twin, t: f64| {
         if moving.seconds(twin, t).is_some_and(|s| s > 8.0) && !killed.swap(true, Ordering::Relaxed)
         {
             let pid = pid.lock().unwrap().expect("plugin spawned");

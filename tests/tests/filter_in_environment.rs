@@ -1,10 +1,10 @@
 //! The safety filter against the twin's environment contract: force is measured in the world
-//! (`hw_ur7e::SpringPlane`), never taken from the filter's own prediction, and the stiffness
+//! (`ur7e_twin::SpringPlane`), never taken from the filter's own prediction, and the stiffness
 //! the filter assumes comes from the online estimator, not from the truth.
 
-use hw_ur7e::{Environment, SpringPlane};
 use nalgebra::Vector3;
 use safety_qp::*;
+use ur7e_twin::{Environment, SpringPlane};
 
 fn state(
     tick: u64,

@@ -13,7 +13,6 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use hw_ur7e::twin::{Clock, Twin, TwinConfig};
 use openigtlink::receiver::{Receiver, ReceiverConfig};
 use openigtlink::server::FrameServer;
 use supervisor::config::{SessionConfig, StreamRole};
@@ -21,6 +20,7 @@ use supervisor::twin_frames::{PoseSource, TwinFrames, device};
 use system_tests::{
     FORCE_TOLERANCE_N, Monitored, assert_faulted_then_done, codes, run_monitored_against, scratch,
 };
+use ur7e_twin::{Clock, Twin, TwinConfig};
 
 static REAL_TIME: Mutex<()> = Mutex::new(());
 

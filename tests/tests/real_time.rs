@@ -86,7 +86,7 @@ fn a_silent_rtde_stream_is_a_stale_state_and_the_arm_stops() {
     // limit, far shorter than the 2 s after which the session calls the state lost.
     let moving = SinceMotion::default();
     let silenced = AtomicBool::new(false);
-    let inject = |twin: &hw_ur7e::Twin, t: f64| {
+    let inject = |twin: &ur7e_twin::Twin, t: f64| {
         if moving.seconds(twin, t).is_some_and(|s| s > 2.0)
             && !silenced.swap(true, Ordering::Relaxed)
         {

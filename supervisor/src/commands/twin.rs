@@ -10,8 +10,8 @@ use std::path::PathBuf;
 use anyhow::Context;
 use std::sync::Arc;
 
-use hw_ur7e::twin::{Twin, TwinConfig};
 use supervisor::twin_frames::{PoseSource, TwinFrames};
+use ur7e_twin::{Twin, TwinConfig};
 
 /// `usvla twin ...`
 #[derive(clap::Args)]
@@ -24,7 +24,7 @@ pub struct TwinArgs {
 enum TwinCommand {
     /// Serve the twin until interrupted. Prints one JSON line with the bound addresses.
     Serve {
-        /// Twin config (TOML, see hw_ur7e::twin::TwinConfig); defaults when absent.
+        /// Twin config (TOML, see ur7e_twin::TwinConfig); defaults when absent.
         #[arg(long)]
         config: Option<PathBuf>,
         /// A session config (`usvla run` format): its subject lies on the bed and the arm

@@ -5,13 +5,13 @@ use nalgebra::{Isometry3, Vector3, Vector6};
 
 use super::TwinConfig;
 use super::dynamics::{ArmModel, GRAVITY_M_S2, Payload};
-use crate::contract::{self, Mode, Status};
 use crate::environment::Environment;
-use crate::kinematics::{Joints, Ur7e};
+use ur7e_model::contract::{self, Mode, Status};
+use ur7e_model::kinematics::{Joints, Ur7e};
 
 mod variables;
 
-pub use crate::modes::{robot_mode, runtime_state, safety_mode};
+pub use ur7e_model::modes::{robot_mode, runtime_state, safety_mode};
 
 /// Something that happened in the twin, stamped with robot time.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]

@@ -10,7 +10,7 @@
 
 use nalgebra::{Isometry3, Matrix6, Vector3, Vector6};
 
-use crate::kinematics::{JOINTS, Joints, Ur7e};
+use ur7e_model::kinematics::{JOINTS, Joints, Ur7e};
 
 /// Standard gravity, m/s².
 pub(crate) const GRAVITY_M_S2: f64 = 9.81;

@@ -7,8 +7,8 @@
 //! in 5.23, after the version the twin reports) and names outside the guide are `NOT_FOUND`.
 
 use super::Robot;
-use crate::kinematics::pose_to_ur;
-use crate::rtde::protocol::{FieldType, Value};
+use ur7e_model::kinematics::pose_to_ur;
+use ur7e_model::rtde::protocol::{FieldType, Value};
 
 /// Nominal 48 V supply of the control box and the arm, V.
 pub(super) const SUPPLY_V: f64 = 48.0;
@@ -501,8 +501,8 @@ impl Robot {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::contract::{self, Mode};
-    use crate::twin::{FreeSpace, TwinConfig};
+    use crate::{FreeSpace, TwinConfig};
+    use ur7e_model::contract::{self, Mode};
 
     fn names(n: &[&str]) -> Vec<String> {
         n.iter().map(|s| s.to_string()).collect()
@@ -530,7 +530,7 @@ mod tests {
         let mut r = Robot::new(TwinConfig::default(), Box::new(FreeSpace));
         r.start_program().unwrap();
         // The driver's own input recipe.
-        let regs = names(&crate::driver::INPUT_NAMES);
+        let regs = names(&ur7e_model::contract::INPUT_NAMES);
         let q0 = r.q();
         let dt = r.cfg.cycle_s();
         // The base joint's target accelerates at 0.5 rad/s² from rest.

@@ -8,10 +8,16 @@
 //!
 //! The twin never runs a program other than `urscript/usvla_servo.script`: it emulates that
 //! program's contract cycle by cycle (see `robot.rs`). The RTDE variables it serves are one
-//! table (`robot/variables.rs`); joint torques and currents come from `dynamics.rs`.
+//! table (`robot/variables.rs`); joint torques and currents come from `dynamics.rs`. What the
+//! probe touches is an [`Environment`] (a [`SpringPlane`] in tests, the virtual patient in `sim`).
+//!
+//! This crate must never be linked into the path that drives a real arm: the supervisor starts a
+//! twin only for a simulated session, and the driver (`hw-ur7e`) knows nothing of it (it meets
+//! the twin as it meets a robot, at a [`ur7e_model::ControllerAddress`]).
 
 mod dashboard;
 mod dynamics;
+mod environment;
 pub mod robot;
 mod rtde_server;
 mod secondary;
@@ -27,10 +33,11 @@ use std::time::{Duration, Instant};
 use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
 
-use crate::contract::Status;
-use crate::environment::{ContactSample, Environment, SpringPlane};
-use crate::kinematics::{Joints, ProbeTool};
+pub use environment::{ContactSample, Environment, SpringPlane};
 pub use robot::{Robot, TwinEvent};
+use ur7e_model::ControllerAddress;
+use ur7e_model::contract::Status;
+use ur7e_model::kinematics::{Joints, ProbeTool};
 
 /// Errors starting the twin.
 #[derive(Debug, thiserror::Error)]
@@ -231,7 +238,7 @@ impl TwinConfig {
                 "max_protocol_version must be 1 or 2".into(),
             ));
         }
-        let kin = crate::kinematics::Ur7e::with_probe(&self.tool);
+        let kin = ur7e_model::kinematics::Ur7e::with_probe(&self.tool);
         if !kin.within_limits(&self.initial_q_rad, 0.0) {
             return Err(TwinError::Config(
                 "initial_q_rad outside the joint limits".into(),
@@ -390,6 +397,16 @@ impl Twin {
     /// Dashboard address.
     pub fn dashboard_addr(&self) -> SocketAddr {
         self.dashboard
+    }
+
+    /// Where a driver finds this twin: its loopback host and the three ports.
+    pub fn controller_address(&self) -> ControllerAddress {
+        ControllerAddress {
+            host: self.rtde.ip().to_string(),
+            rtde_port: self.rtde.port(),
+            secondary_port: self.secondary.port(),
+            dashboard_port: self.dashboard.port(),
+        }
     }
 
     /// The configuration.

@@ -4,6 +4,19 @@
 /// The control program text, exactly as uploaded.
 pub const PROGRAM: &str = include_str!("../urscript/usvla_servo.script");
 
+/// Registers the driver writes each cycle, in recipe order (the contract's input registers).
+pub const INPUT_NAMES: [&str; 9] = [
+    "input_double_register_24",
+    "input_double_register_25",
+    "input_double_register_26",
+    "input_double_register_27",
+    "input_double_register_28",
+    "input_double_register_29",
+    "input_int_register_24",
+    "input_int_register_25",
+    "input_double_register_30",
+];
+
 /// Contract version reported in `output_int_register_26`.
 pub const CONTRACT_VERSION: i32 = 1;
 

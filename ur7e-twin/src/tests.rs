@@ -5,8 +5,8 @@ use std::net::TcpStream;
 use std::time::Duration;
 
 use super::*;
-use crate::contract::{self, PROGRAM};
-use crate::rtde::{ClientOptions, FieldType, Incoming, RtdeClient, RtdeError, Value};
+use ur7e_model::contract::{self, PROGRAM};
+use ur7e_model::rtde::{ClientOptions, FieldType, Incoming, RtdeClient, RtdeError, Value};
 
 fn opts() -> ClientOptions {
     ClientOptions {
@@ -128,7 +128,7 @@ fn rtde_negotiation_recipes_and_streaming_in_real_time() {
         panic!()
     };
     let snap = twin.snapshot();
-    let expect = crate::kinematics::pose_to_ur(&snap.tcp_pose);
+    let expect = ur7e_model::kinematics::pose_to_ur(&snap.tcp_pose);
     for i in 0..3 {
         assert!((pose[i] - expect[i]).abs() < 1e-9);
     }
@@ -209,7 +209,7 @@ fn secondary_accepts_only_our_program_and_dashboard_answers() {
 /// A lock-step client with our program's recipes.
 struct Stepper {
     c: RtdeClient,
-    inputs: crate::rtde::Recipe,
+    inputs: ur7e_model::rtde::Recipe,
 }
 
 impl Stepper {
@@ -654,7 +654,7 @@ fn secondary_streams_robot_state_at_10_hz() {
                 }
                 4 => {
                     assert_eq!(len, 5 + 96);
-                    let pose = crate::kinematics::pose_to_ur(&twin.snapshot().tcp_pose);
+                    let pose = ur7e_model::kinematics::pose_to_ur(&twin.snapshot().tcp_pose);
                     assert!((0..6).all(|i| (f64_at(8 * i) - pose[i]).abs() < 1e-12));
                     // The TCP offset: 0.16 m along the flange z axis.
                     assert_eq!(f64_at(8 * 8), 0.16);

@@ -19,9 +19,9 @@ use std::time::{Duration, Instant};
 
 use super::Shared;
 use super::robot::{Robot, robot_mode, safety_mode};
-use crate::contract;
-use crate::kinematics::pose_to_ur;
-use crate::rtde::protocol::Value;
+use ur7e_model::contract;
+use ur7e_model::kinematics::pose_to_ur;
+use ur7e_model::rtde::protocol::Value;
 
 /// Largest script accepted, bytes.
 const MAX_SCRIPT: usize = 256 * 1024;

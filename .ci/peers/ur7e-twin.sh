@@ -21,7 +21,7 @@ for _ in $(seq 100); do
   kill -0 $TWIN 2>/dev/null || { cat "$LOG" >&2; exit 1; }
   sleep 0.1
 done
-grep -q '"rtde":"127.0.0.1:30004"' "$LOG" || { echo "hw-ur7e peer: twin did not start on 30004" >&2; cat "$LOG" >&2; exit 1; }
+grep -q '"rtde":"127.0.0.1:30004"' "$LOG" || { echo "ur7e-twin peer: twin did not start on 30004" >&2; cat "$LOG" >&2; exit 1; }
 
 timeout 60 .venv/bin/python - <<'PY'
 import math, time
@@ -149,12 +149,12 @@ assert r.getOutputIntRegister(12) == 0 and r.getOutputDoubleRegister(19) == 0.0
 t0 = r.getTimestamp(); time.sleep(0.2)
 assert r.getTimestamp() > t0
 r.disconnect()
-print("hw-ur7e peer: ur_rtde's default receive recipe, IO interface and a recipe of %d outputs agree with the twin" % len(every))
+print("ur7e-twin peer: ur_rtde's default receive recipe, IO interface and a recipe of %d outputs agree with the twin" % len(every))
 
 d = dashboard_client.DashboardClient("127.0.0.1")
 d.connect()
 assert d.robotmode() == "Robotmode: RUNNING", d.robotmode()
 assert d.safetystatus() == "Safetystatus: NORMAL"
 d.disconnect()
-print("hw-ur7e peer: ur_rtde receive interface and dashboard client agree with the twin")
+print("ur7e-twin peer: ur_rtde receive interface and dashboard client agree with the twin")
 PY

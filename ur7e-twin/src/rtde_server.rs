@@ -9,7 +9,7 @@ use std::time::Duration;
 
 use super::robot::Robot;
 use super::{Clock, Shared};
-use crate::rtde::protocol::{
+use ur7e_model::rtde::protocol::{
     ClientMessage, FieldType, MessageLevel, PacketReader, RtdeError, ServerMessage, SetupEntry,
     TextMessage, decode_values, frame,
 };
@@ -80,7 +80,7 @@ fn data_package(robot: &Robot, version: u16, r: &OutRecipe) -> Result<Vec<u8>, R
     for n in &r.names {
         robot.output_value(n).encode(&mut payload);
     }
-    frame(crate::rtde::protocol::kind::DATA_PACKAGE, &payload)
+    frame(ur7e_model::rtde::protocol::kind::DATA_PACKAGE, &payload)
 }
 
 fn text(level: MessageLevel, message: String) -> ServerMessage {
