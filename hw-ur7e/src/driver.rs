@@ -1241,6 +1241,20 @@ fn plan_cycle(inner: &Inner, core: &mut Core, s: &RobotState, dt: f64) -> (Mode,
     if !may_move && (!matches!(core.plan, Plan::ZeroFt) || core.fault.is_some()) {
         core.plan = Plan::Hold;
     }
+    // While the program holds a latched stop (its own reflex retreating along the tool axis, its
+    // watchdog, a refused target) it ignores servo targets, and only HOLD lets it re-arm once
+    // its own motion has ended: hold, and let a back-off in progress start its step again from
+    // where the arm is once the program servos again.
+    if s.program_status.is_latched_stop() {
+        if let Plan::Retract { total_m, .. } = core.plan {
+            core.plan = Plan::Retract {
+                seg: back_off_step(cfg, inner.kin.fk(&s.q), s.timestamp_s, cfg.back_off_m),
+                total_m,
+            };
+        }
+        core.last_cmd_q = Some(s.q);
+        return (Mode::Hold, s.q);
+    }
     let seg = match core.plan {
         Plan::Hold => {
             core.last_cmd_q = Some(s.q);

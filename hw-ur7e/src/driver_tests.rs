@@ -323,15 +323,99 @@ fn program_reflex_is_independent_of_the_driver() {
     follow(&driver, 0, t0 + 4.0, path, |s| {
         s.program_status == Status::Reflex
     });
-    wait_robot(&driver, "program reflex", |s| {
+    let tripped = wait_robot(&driver, "program reflex", |s| {
         s.program_status == Status::Reflex
     });
     assert_eq!(driver.fault(), Some(Fault::ProgramStop(Status::Reflex)));
-    let snap = twin.snapshot();
+    // The program retreats along the tool axis until the force is under its 30 N, stops, and
+    // re-arms on the driver's HOLD once still. Its `stopj` from the retreat's 40 mm/s carries
+    // the probe about 0.25 mm (0.5 N at 2 N/mm) further out.
+    let settled = wait_robot(&driver, "the retreat's end", |s| {
+        s.program_status == Status::Ready && s.qd.iter().all(|v| v.abs() < 1e-5)
+    });
     assert!(
-        snap.raw_wrench[2] < 33.0,
+        (28.5..=30.0).contains(&settled.force_n()),
         "stopped at {} N",
-        snap.raw_wrench[2]
+        settled.force_n()
+    );
+    let rise = settled.tcp_pose.translation.vector - tripped.tcp_pose.translation.vector;
+    assert!(rise.z > 0.0 && rise.xy().norm() < 1e-4, "moved {rise:?}");
+    assert_eq!(driver.fault(), Some(Fault::ProgramStop(Status::Reflex)));
+}
+
+/// A skin that rises toward the probe at `speed_m_s` from robot time `from_s` for `rise_m`.
+struct RisingPlane {
+    plane: SpringPlane,
+    from_s: f64,
+    speed_m_s: f64,
+    rise_m: f64,
+}
+
+impl Environment for RisingPlane {
+    fn contact(&mut self, pose: &Isometry3<f64>, v: &Vector3<f64>, t: f64) -> ContactSample {
+        let risen_m = (self.speed_m_s * (t - self.from_s)).clamp(0.0, self.rise_m);
+        let mut plane = self.plane;
+        plane.surface_z_m += risen_m;
+        plane.contact(pose, v, t)
+    }
+}
+
+/// The largest force a held probe meets while the skin under it rises 25 mm at 20 mm/s (60 N
+/// at 2 N/mm if nothing yielded), with the driver's and the program's reflexes at `driver_n`
+/// and `program_n`.
+fn held_probe_under_a_rising_skin(driver_n: f64, program_n: f64) -> f64 {
+    let cfg = TwinConfig::ephemeral(Clock::LockStep);
+    let kin = crate::kinematics::Ur7e::with_probe(&cfg.tool);
+    let home = kin.fk(&cfg.initial_q_rad);
+    let skin = RisingPlane {
+        plane: SpringPlane {
+            surface_z_m: home.translation.z - 0.005,
+            stiffness_n_m: 2000.0,
+            damping_n_s_m: 0.0,
+        },
+        from_s: 1.5,
+        speed_m_s: 0.02,
+        rise_m: 0.025,
+    };
+    let twin = Twin::start(cfg, Box::new(skin)).unwrap();
+    let driver = Driver::connect(DriverConfig {
+        reflex_force_n: driver_n,
+        program_reflex_force_n: program_n,
+        ..config(&twin)
+    })
+    .unwrap();
+    let t0 = driver.state().unwrap().timestamp_s;
+    // 2.5 mm into the skin (5 N), held there, before the skin starts to rise.
+    let path = |t: f64| Isometry3::translation(0.0, 0.0, -(0.015 * (t - t0)).min(0.0075)) * home;
+    follow(&driver, 0, 1.4, path, |_| false);
+    driver.stop();
+    let rx = driver.subscribe();
+    let mut largest_n = 0.0f64;
+    while let Ok(s) = rx.recv_timeout(Duration::from_secs(20)) {
+        largest_n = largest_n.max(s.force_n());
+        if s.timestamp_s > 1.5 + 0.025 / 0.02 + 1.0 {
+            break;
+        }
+    }
+    largest_n
+}
+
+#[test]
+fn a_skin_rising_into_a_held_probe_is_yielded_to_by_either_reflex() {
+    // The skin gains on the probe only until the yield reaches the skin's 20 mm/s: with the
+    // driver's back-off a step to 40 mm/s within a cycle and the servo's lag (the feedforward
+    // keeps it small), with the program's `speedl` at 1 m/s² within 20 ms, 0.2 mm (0.4 N); and
+    // one cycle of detection, 0.04 mm. So either reflex holds the force within 0.5 N of its
+    // threshold, where a stopped arm would meet 60 N.
+    let driver_only = held_probe_under_a_rising_skin(25.0, 1000.0);
+    assert!(
+        driver_only <= 25.5,
+        "the driver's reflex let {driver_only} N through"
+    );
+    let program_only = held_probe_under_a_rising_skin(1000.0, 30.0);
+    assert!(
+        program_only <= 30.5,
+        "the program's reflex let {program_only} N through"
     );
 }
 

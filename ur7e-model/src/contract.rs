@@ -41,6 +41,14 @@ pub const WATCHDOG_CYCLES: u32 = 25;
 pub const MAX_STEP_RAD: f64 = 0.01;
 /// Deceleration of the program's `stopj`, rad/s^2.
 pub const STOP_DECEL_RAD_S2: f64 = 10.0;
+/// Speed of the program reflex's retreat along the tool axis, m/s: the driver's default
+/// back-off speed, under the 50 mm/s free-space speed limit.
+pub const REFLEX_RETREAT_SPEED_M_S: f64 = 0.04;
+/// Acceleration of the retreat's `speedl`, m/s^2 (rad/s^2 for the rotation it brings to rest):
+/// the retreat reaches its speed within 40 ms.
+pub const REFLEX_RETREAT_ACCEL_M_S2: f64 = 1.0;
+/// Longest retreat the program makes on its own between two servo cycles, m (commanded).
+pub const REFLEX_RETREAT_MAX_M: f64 = 0.05;
 
 /// Modes the driver writes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -150,6 +158,14 @@ mod tests {
         assert!(PROGRAM.starts_with("def usvla_servo():"));
         assert!(PROGRAM.contains(&format!("WATCHDOG_CYCLES = {WATCHDOG_CYCLES}")));
         assert!(PROGRAM.contains(&format!("MAX_STEP_RAD = {MAX_STEP_RAD}")));
+        assert!(PROGRAM.contains(&format!("STOP_DECEL_RAD_S2 = {STOP_DECEL_RAD_S2:.1}")));
+        assert!(PROGRAM.contains(&format!(
+            "REFLEX_RETREAT_SPEED_M_S = {REFLEX_RETREAT_SPEED_M_S}"
+        )));
+        assert!(PROGRAM.contains(&format!(
+            "REFLEX_RETREAT_ACCEL_M_S2 = {REFLEX_RETREAT_ACCEL_M_S2:.1}"
+        )));
+        assert!(PROGRAM.contains(&format!("REFLEX_RETREAT_MAX_M = {REFLEX_RETREAT_MAX_M}")));
         assert!(PROGRAM.contains(&format!(
             "write_output_integer_register({OUT_CONTRACT}, {CONTRACT_VERSION})"
         )));

@@ -30,6 +30,9 @@ enum Motion {
     Servo { target: Joints },
     /// Decelerating to rest at `decel_rad_s2`.
     Stopping { decel_rad_s2: f64 },
+    /// `speedl` toward this TCP velocity (base frame, no rotation), m/s, at
+    /// [`contract::REFLEX_RETREAT_ACCEL_M_S2`]: our program's reflex retreat.
+    Speedl { velocity_m_s: Vector3<f64> },
 }
 
 /// State of our program's emulation.
@@ -38,6 +41,10 @@ struct Program {
     status: Status,
     last_heartbeat: i32,
     quiet_cycles: u32,
+    /// Distance the reflex has retreated since the last servo cycle, m (commanded).
+    retreated_m: f64,
+    /// The reflex's retreat moved the arm last cycle.
+    retreating: bool,
 }
 
 /// Joint torque per motor current at the joint output (motor constant times the gear ratio),
@@ -255,6 +262,8 @@ impl Robot {
             status: Status::Ready,
             last_heartbeat: self.in_int[contract::IN_HEARTBEAT],
             quiet_cycles: 0,
+            retreated_m: 0.0,
+            retreating: false,
         });
         self.motion = Motion::Hold;
         self.event("program usvla_servo started");
@@ -362,11 +371,35 @@ impl Robot {
                     p.quiet_cycles
                 ));
             }
+        } else if limit_n > 0.0
+            && force_n > limit_n
+            && (!latched || p.status == Status::Reflex)
+            && p.retreated_m < contract::REFLEX_RETREAT_MAX_M
+        {
+            if !latched {
+                event = Some(format!(
+                    "program force reflex at {force_n:.1} N: retreating"
+                ));
+            }
+            p.status = Status::Reflex;
+            // Along the tool axis (the beam, into the patient), backwards.
+            let away = self.kin.fk(&self.q).rotation * -Vector3::z();
+            self.motion = Motion::Speedl {
+                velocity_m_s: away * contract::REFLEX_RETREAT_SPEED_M_S,
+            };
+            p.retreated_m += contract::REFLEX_RETREAT_SPEED_M_S * self.cfg.cycle_s();
+            p.retreating = true;
         } else if limit_n > 0.0 && force_n > limit_n && !latched {
             p.status = Status::Reflex;
             self.motion = stop;
-            event = Some(format!("program force reflex stop at {force_n:.1} N"));
+            event = Some(format!(
+                "program force reflex stop at {force_n:.1} N (retreat spent)"
+            ));
         } else if latched {
+            if p.retreating {
+                self.motion = stop;
+                p.retreating = false;
+            }
             if mode == Mode::Hold {
                 p.status = Status::Ready;
                 event = Some("program re-armed".to_string());
@@ -388,6 +421,7 @@ impl Robot {
                 ));
             } else {
                 p.status = Status::Servoing;
+                p.retreated_m = 0.0;
                 self.motion = Motion::Servo { target };
             }
         } else if mode == Mode::ZeroFt {
@@ -409,6 +443,45 @@ impl Robot {
         self.program = Some(p);
         if let Some(e) = event {
             self.event(e);
+        }
+    }
+
+    /// One cycle of `speedl`: the TCP twist moves toward `velocity_m_s` (no rotation) by at most
+    /// [`contract::REFLEX_RETREAT_ACCEL_M_S2`] per second in its linear and its angular part, and
+    /// the joints follow it through the inverse Jacobian. Where the Jacobian cannot be inverted
+    /// or a joint would pass its speed limit, the arm stops instead (as the controller's own
+    /// checks would).
+    fn speedl(&mut self, velocity_m_s: &Vector3<f64>, dt: f64) {
+        let jacobian = self.kin.jacobian(&self.q);
+        let now = jacobian * Vector6::from_row_slice(&self.qd);
+        let step = contract::REFLEX_RETREAT_ACCEL_M_S2 * dt;
+        let towards = |current: Vector3<f64>, wanted: Vector3<f64>| {
+            let change = wanted - current;
+            current + change * (step / change.norm().max(step))
+        };
+        let linear = towards(now.fixed_rows::<3>(0).into(), *velocity_m_s);
+        let angular = towards(now.fixed_rows::<3>(3).into(), Vector3::zeros());
+        let twist = Vector6::new(
+            linear.x, linear.y, linear.z, angular.x, angular.y, angular.z,
+        );
+        let limits = *self.kin.limits();
+        let qd = jacobian.lu().solve(&twist).filter(|qd| {
+            qd.iter()
+                .zip(&limits)
+                .all(|(v, l)| v.is_finite() && v.abs() <= l.velocity_rad_s)
+        });
+        match qd {
+            Some(qd) => {
+                for i in 0..6 {
+                    self.qd[i] = qd[i] * self.speed_slider;
+                    self.q[i] += self.qd[i] * dt;
+                }
+            }
+            None => {
+                self.motion = Motion::Stopping {
+                    decel_rad_s2: contract::STOP_DECEL_RAD_S2,
+                };
+            }
         }
     }
 
@@ -582,6 +655,10 @@ impl Robot {
                     self.q[i] += self.qd[i] * dt;
                 }
                 self.target_q = target;
+            }
+            Motion::Speedl { velocity_m_s } => {
+                self.speedl(&velocity_m_s, dt);
+                self.target_q = self.q;
             }
             Motion::Stopping { decel_rad_s2 } => {
                 let speed = self.qd.iter().map(|v| v.abs()).fold(0.0, f64::max);
