@@ -59,6 +59,9 @@ pub enum SolverStatus {
     Solved,
     /// Solved to reduced accuracy.
     AlmostSolved,
+    /// A solution (of reduced accuracy, as a rule) that breaks a reported row past its
+    /// tightening, that is the limit itself: not used.
+    Inaccurate,
     /// Primal infeasible (the safe set is empty under the linearised model).
     Infeasible,
     /// Iteration limit reached.

@@ -7,7 +7,7 @@ use crate::fallback;
 use crate::geometry::{Pose, Step};
 use crate::limits::{Limits, LimitsError};
 use crate::path::{
-    MM, PathBuilder, Reference, Target, VARS_PER_STEP, Weights, columns, step_reports,
+    MM, PathBuilder, Reference, TIGHTEN, Target, VARS_PER_STEP, Weights, columns, step_reports,
 };
 use crate::qp::{CachedSolver, ConicProblem, ExportedQp};
 use crate::situation::Situation;
@@ -404,6 +404,19 @@ impl SafetyFilter {
             .enumerate()
             .map(|(step, constraints)| StepMargins { step, constraints })
             .collect();
+        // A reduced-accuracy solve (the iteration cap) can leave a row broken. Each step would
+        // still pass the tick filter and the verifier before it moved the arm, but a chunk
+        // decision reports only steps whose every row holds: such a chunk is not used (its
+        // margins stay in the log to show what broke).
+        let broken = decision
+            .margins
+            .iter()
+            .flat_map(|m| &m.constraints)
+            .any(|c| !(c.margin >= -TIGHTEN));
+        if broken {
+            decision.solver.status = SolverStatus::Inaccurate;
+            return decision;
+        }
         decision.filtered = Some(if decision.solver.status == SolverStatus::NominalFeasible {
             nominal.to_vec()
         } else {

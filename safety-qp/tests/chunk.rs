@@ -143,6 +143,25 @@ fn worst_margin(decision: &ChunkDecision) -> (f64, Option<(usize, ConstraintKind
 const TIGHTENING: f64 = 1e-6;
 
 #[test]
+fn a_reduced_accuracy_chunk_that_breaks_a_reported_row_is_not_used() {
+    // Found by the property below: the elbow 0.24 rad from straight, a chunk 1.7 mm a step
+    // sideways 2 mm above the skin. The solver stops at its iteration cap with a solution of
+    // reduced accuracy that breaks a joint row of a later step by 2e-5 rad.
+    let start = [0.0, 0.0, SKIN_Z + 0.002];
+    let mut state = probe_at(start);
+    state.joints.positions_rad = [0.0, 0.0, 0.24314638076914002, 0.0, 0.0, 0.0];
+    let decision = filter().chunk(&state, &line(start, [0.0, -0.00166416649979819, 0.0], 50));
+    let (worst, at) = worst_margin(&decision);
+    if decision.solver.status.usable() {
+        assert!(worst >= -TIGHTENING, "{worst} at {at:?}");
+    } else {
+        assert_eq!(decision.solver.status, SolverStatus::Inaccurate);
+        assert!(decision.filtered.is_none());
+        assert!(worst < -TIGHTENING, "{worst} at {at:?}");
+    }
+}
+
+#[test]
 fn a_chunk_driving_a_joint_into_its_limit_stops_the_joint_there() {
     // Identity Jacobian: joint 0 turns 1 rad per metre along x. At 2.85 rad, 0.1 rad short of
     // its upper limit of 3 rad less the default margin of 0.05 rad, a chunk moving 3 mm per
