@@ -412,7 +412,7 @@ impl SafetyFilter {
             .margins
             .iter()
             .flat_map(|m| &m.constraints)
-            .any(|c| !(c.margin >= -TIGHTEN));
+            .any(|c| c.margin.is_nan() || c.margin < -TIGHTEN);
         if broken {
             decision.solver.status = SolverStatus::Inaccurate;
             return decision;
