@@ -192,17 +192,21 @@ fn watchdog_stops_the_arm_when_the_driver_stalls() {
     );
 }
 
-#[test]
-fn force_reflex_trips_backs_off_and_latches() {
-    let cfg = TwinConfig::ephemeral(Clock::LockStep);
-    let kin = crate::kinematics::Ur7e::with_probe(&cfg.tool);
-    let home = kin.fk(&cfg.initial_q_rad);
-    let surface_z_m = home.translation.z - 0.005;
-    let plane = SpringPlane {
-        surface_z_m,
+/// The probe's pose at the twin's initial joints, and a skin of 2 N/mm 5 mm below it.
+fn home_above_skin(cfg: &TwinConfig) -> (Isometry3<f64>, SpringPlane) {
+    let home = crate::kinematics::Ur7e::with_probe(&cfg.tool).fk(&cfg.initial_q_rad);
+    let skin = SpringPlane {
+        surface_z_m: home.translation.z - 0.005,
         stiffness_n_m: 2000.0,
         damping_n_s_m: 0.0,
     };
+    (home, skin)
+}
+
+#[test]
+fn force_reflex_trips_backs_off_and_latches() {
+    let cfg = TwinConfig::ephemeral(Clock::LockStep);
+    let (home, plane) = home_above_skin(&cfg);
     let twin = Twin::start(cfg, Box::new(plane)).unwrap();
     let driver = Driver::connect(config(&twin)).unwrap();
     let t0 = driver.state().unwrap().timestamp_s;
@@ -249,14 +253,7 @@ fn force_reflex_trips_backs_off_and_latches() {
 #[test]
 fn withdraw_lifts_a_probe_in_contact_and_a_stop_does_not_cut_the_back_off_short() {
     let cfg = TwinConfig::ephemeral(Clock::LockStep);
-    let kin = crate::kinematics::Ur7e::with_probe(&cfg.tool);
-    let home = kin.fk(&cfg.initial_q_rad);
-    let surface_z_m = home.translation.z - 0.005;
-    let plane = SpringPlane {
-        surface_z_m,
-        stiffness_n_m: 2000.0,
-        damping_n_s_m: 0.0,
-    };
+    let (home, plane) = home_above_skin(&cfg);
     let twin = Twin::start(cfg, Box::new(plane)).unwrap();
     let driver = Driver::connect(config(&twin)).unwrap();
     let t0 = driver.state().unwrap().timestamp_s;
@@ -305,13 +302,7 @@ fn withdraw_lifts_a_probe_in_contact_and_a_stop_does_not_cut_the_back_off_short(
 #[test]
 fn program_reflex_is_independent_of_the_driver() {
     let cfg = TwinConfig::ephemeral(Clock::LockStep);
-    let kin = crate::kinematics::Ur7e::with_probe(&cfg.tool);
-    let home = kin.fk(&cfg.initial_q_rad);
-    let plane = SpringPlane {
-        surface_z_m: home.translation.z - 0.005,
-        stiffness_n_m: 2000.0,
-        damping_n_s_m: 0.0,
-    };
+    let (home, plane) = home_above_skin(&cfg);
     let twin = Twin::start(cfg, Box::new(plane)).unwrap();
     let driver = Driver::connect(DriverConfig {
         reflex_force_n: 1000.0,
@@ -365,14 +356,9 @@ impl Environment for RisingPlane {
 /// and `program_n`.
 fn held_probe_under_a_rising_skin(driver_n: f64, program_n: f64) -> f64 {
     let cfg = TwinConfig::ephemeral(Clock::LockStep);
-    let kin = crate::kinematics::Ur7e::with_probe(&cfg.tool);
-    let home = kin.fk(&cfg.initial_q_rad);
+    let (home, plane) = home_above_skin(&cfg);
     let skin = RisingPlane {
-        plane: SpringPlane {
-            surface_z_m: home.translation.z - 0.005,
-            stiffness_n_m: 2000.0,
-            damping_n_s_m: 0.0,
-        },
+        plane,
         from_s: 1.5,
         speed_m_s: 0.02,
         rise_m: 0.025,
@@ -436,13 +422,8 @@ fn protective_stop_needs_a_deliberate_rearm() {
         protective_force_n: 40.0,
         ..TwinConfig::ephemeral(Clock::LockStep)
     };
-    let kin = crate::kinematics::Ur7e::with_probe(&cfg.tool);
-    let home = kin.fk(&cfg.initial_q_rad);
-    let plane = Arc::new(Mutex::new(SpringPlane {
-        surface_z_m: home.translation.z - 0.005,
-        stiffness_n_m: 2000.0,
-        damping_n_s_m: 0.0,
-    }));
+    let (home, plane) = home_above_skin(&cfg);
+    let plane = Arc::new(Mutex::new(plane));
     let twin = Twin::start(cfg, Box::new(MovablePlane(plane.clone()))).unwrap();
     let driver = Driver::connect(DriverConfig {
         reflex_force_n: 1000.0,
