@@ -268,6 +268,8 @@ pub struct CheckpointFiles {
     pub tokenizer: Vec<u8>,
     /// SHA-256 of `model.safetensors`.
     pub weights_sha256: String,
+    /// Every other file the manifest lists (a training checkpoint's optimiser state), by name.
+    pub extra: BTreeMap<String, Vec<u8>>,
 }
 
 fn read(dir: &Path, name: &str) -> Result<Vec<u8>, NetError> {
@@ -294,13 +296,17 @@ impl CheckpointFiles {
         let mut take = |name: &str| contents.remove(name).unwrap_or_default();
         let config_bytes = take(CONFIG_FILE);
         let config = NetConfig::from_json(&String::from_utf8_lossy(&config_bytes))?;
+        let weights = take(WEIGHTS_FILE);
+        let norm_stats = String::from_utf8_lossy(&take(NORM_STATS_FILE)).into_owned();
+        let tokenizer = take(TOKENIZER_FILE);
         Ok(Self {
             dir: dir.to_path_buf(),
             config,
-            weights: take(WEIGHTS_FILE),
-            norm_stats: String::from_utf8_lossy(&take(NORM_STATS_FILE)).into_owned(),
-            tokenizer: take(TOKENIZER_FILE),
+            weights,
+            norm_stats,
+            tokenizer,
             weights_sha256: manifest.files[WEIGHTS_FILE].to_ascii_lowercase(),
+            extra: contents,
         })
     }
 }

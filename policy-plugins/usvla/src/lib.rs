@@ -24,6 +24,7 @@ pub mod norm;
 pub mod policy;
 pub mod preprocess;
 pub mod tokenize;
+pub mod train;
 
 /// The tensor library, re-exported so callers name the same `DType` and `Device`.
 pub use candle_core;
@@ -67,6 +68,9 @@ pub enum NetError {
     /// An observation or noise the network cannot take.
     #[error("input: {0}")]
     Input(String),
+    /// A training step could not be taken (the weights are unchanged).
+    #[error("training: {0}")]
+    Training(String),
     /// A tensor operation failed.
     #[error("tensor op: {0}")]
     Candle(#[from] candle_core::Error),

@@ -166,7 +166,10 @@ impl AdaNorm {
 
     /// Returns the normalised `x` and the gate (`[1, width]`).
     fn forward(&self, x: &Tensor, cond: &Tensor) -> Result<(Tensor, Tensor), NetError> {
-        let m = self.dense.forward(cond)?.to_dtype(DType::F32)?;
+        let m = self
+            .dense
+            .forward(cond)?
+            .to_dtype(crate::nn::accumulate_dtype(x.dtype()))?;
         let scale = m.narrow(D::Minus1, 0, self.width)?;
         let shift = m.narrow(D::Minus1, self.width, self.width)?;
         let gate = m.narrow(D::Minus1, 2 * self.width, self.width)?;
@@ -710,6 +713,15 @@ pub struct NetInputs {
     pub ultrasound: Option<Tensor>,
 }
 
+/// What one observation contributes to every velocity evaluation: the prefix's keys and values
+/// and, where the ultrasound branch runs, the fusion output for the chunk's positions.
+pub struct Conditioning {
+    /// The prefix KV cache.
+    pub cache: PrefixCache,
+    /// `[chunk, expert width]` added to the expert's output, if the fusion ran.
+    pub fused: Option<Tensor>,
+}
+
 /// The whole US-VLA network.
 pub struct UsvlaNet {
     cfg: NetConfig,
@@ -819,16 +831,13 @@ impl UsvlaNet {
         Ok(())
     }
 
-    /// Runs the prefix once, the fusion once, then `num_steps` Euler steps from `noise`
-    /// (`[chunk, max_action_dim]`) at t = 1 down to 0. Returns normalised actions
-    /// `[chunk, max_action_dim]` in f32. `use_fusion = false` skips the ultrasound branch.
-    pub fn sample_actions(
+    /// Runs the prefix once and, with `use_fusion` and an ultrasound image, the USFM encoder
+    /// and the fusion block once: everything a velocity evaluation needs besides `x_t` and `t`.
+    pub fn condition(
         &self,
         inputs: &NetInputs,
-        noise: &Tensor,
         use_fusion: bool,
-    ) -> Result<Tensor, NetError> {
-        self.check_inputs(inputs, noise)?;
+    ) -> Result<Conditioning, NetError> {
         let (embeddings, valid) = self.embed_prefix(inputs)?;
         let (prefix_out, cache) = self.prefix.forward(&embeddings, &valid)?;
         let chunk = self.cfg.chunk_length;
@@ -841,29 +850,64 @@ impl UsvlaNet {
             }
             _ => None,
         };
+        Ok(Conditioning { cache, fused })
+    }
+
+    /// The velocity `v(x_t, t)` (`[chunk, max_action_dim]`, compute dtype) under a
+    /// conditioning: the expert over the cached prefix, plus the fusion output where there is one,
+    /// then the action projection.
+    pub fn velocity_given(
+        &self,
+        conditioning: &Conditioning,
+        x_t: &Tensor,
+        t: f32,
+    ) -> Result<Tensor, NetError> {
+        let h = self
+            .expert
+            .forward(&x_t.to_dtype(self.dtype)?, t, &conditioning.cache)?;
+        let h = match &conditioning.fused {
+            Some(f) => (h + f)?,
+            None => h,
+        };
+        self.expert.project(&h)
+    }
+
+    /// Runs the prefix once, the fusion once, then `num_steps` Euler steps from `noise`
+    /// (`[chunk, max_action_dim]`) at t = 1 down to 0. Returns normalised actions
+    /// `[chunk, max_action_dim]` in f32. `use_fusion = false` skips the ultrasound branch.
+    pub fn sample_actions(
+        &self,
+        inputs: &NetInputs,
+        noise: &Tensor,
+        use_fusion: bool,
+    ) -> Result<Tensor, NetError> {
+        self.check_inputs(inputs, noise)?;
+        let conditioning = self.condition(inputs, use_fusion)?;
         let steps = self.cfg.num_steps;
         let dt = -1.0f64 / steps as f64;
         let mut x = noise.to_dtype(DType::F32)?;
         for step in 0..steps {
             let t = (1.0 + step as f64 * dt) as f32;
-            let h = self.expert.forward(&x.to_dtype(self.dtype)?, t, &cache)?;
-            let h = match &fused {
-                Some(f) => (h + f)?,
-                None => h,
-            };
-            let v = self.expert.project(&h)?.to_dtype(DType::F32)?;
+            let v = self
+                .velocity_given(&conditioning, &x, t)?
+                .to_dtype(DType::F32)?;
             x = (x + (v * f64::from(dt as f32))?)?;
         }
         Ok(x)
     }
 
-    /// The velocity field at one time (tests and parity checks).
-    pub fn velocity(&self, inputs: &NetInputs, x_t: &Tensor, t: f32) -> Result<Tensor, NetError> {
+    /// The velocity field at one time (training and parity checks), `[chunk, max_action_dim]`
+    /// in the compute dtype.
+    pub fn velocity(
+        &self,
+        inputs: &NetInputs,
+        x_t: &Tensor,
+        t: f32,
+        use_fusion: bool,
+    ) -> Result<Tensor, NetError> {
         self.check_inputs(inputs, x_t)?;
-        let (embeddings, valid) = self.embed_prefix(inputs)?;
-        let (_, cache) = self.prefix.forward(&embeddings, &valid)?;
-        let h = self.expert.forward(&x_t.to_dtype(self.dtype)?, t, &cache)?;
-        Ok(self.expert.project(&h)?.to_dtype(DType::F32)?)
+        let conditioning = self.condition(inputs, use_fusion)?;
+        self.velocity_given(&conditioning, x_t, t)
     }
 
     /// The SigLIP tower (component tests).

@@ -128,9 +128,19 @@ impl Linear {
     }
 }
 
-/// `x * rsqrt(mean(x^2) + eps)` over the last dimension, in f32.
+/// The dtype norms, rotary embedding and softmax are computed in: f64 stays f64 (the
+/// finite-difference checks of training run there), every narrower dtype is widened to f32.
+pub fn accumulate_dtype(dtype: DType) -> DType {
+    if dtype == DType::F64 {
+        DType::F64
+    } else {
+        DType::F32
+    }
+}
+
+/// `x * rsqrt(mean(x^2) + eps)` over the last dimension, in [`accumulate_dtype`].
 pub fn rms(x: &Tensor, eps: f64) -> Result<Tensor, NetError> {
-    let x = x.to_dtype(DType::F32)?;
+    let x = x.to_dtype(accumulate_dtype(x.dtype()))?;
     let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
     Ok(x.broadcast_div(&(ms + eps)?.sqrt()?)?)
 }
@@ -146,7 +156,7 @@ impl RmsNorm {
     pub fn new(src: &mut dyn Source, prefix: &str, dim: usize) -> Result<Self, NetError> {
         let w = src.tensor(&format!("{prefix}.weight"), &[dim], SMALL)?;
         Ok(Self {
-            one_plus_w: (w.to_dtype(DType::F32)? + 1.0)?,
+            one_plus_w: (w.to_dtype(accumulate_dtype(w.dtype()))? + 1.0)?,
         })
     }
 
@@ -157,7 +167,7 @@ impl RmsNorm {
     }
 }
 
-/// LayerNorm with gain and bias over the last dimension, computed in f32.
+/// LayerNorm with gain and bias over the last dimension, computed in [`accumulate_dtype`].
 #[derive(Clone, Debug)]
 pub struct LayerNorm {
     weight: Tensor,
@@ -170,9 +180,10 @@ impl LayerNorm {
     pub fn new(src: &mut dyn Source, prefix: &str, dim: usize, eps: f64) -> Result<Self, NetError> {
         let weight = src.tensor(&format!("{prefix}.weight"), &[dim], GAIN)?;
         let bias = src.tensor(&format!("{prefix}.bias"), &[dim], SMALL)?;
+        let wide = accumulate_dtype(weight.dtype());
         Ok(Self {
-            weight: weight.to_dtype(DType::F32)?,
-            bias: bias.to_dtype(DType::F32)?,
+            weight: weight.to_dtype(wide)?,
+            bias: bias.to_dtype(wide)?,
             eps,
         })
     }
@@ -180,7 +191,7 @@ impl LayerNorm {
     /// Normalises the last dimension.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor, NetError> {
         let dtype = x.dtype();
-        let x = x.to_dtype(DType::F32)?;
+        let x = x.to_dtype(accumulate_dtype(dtype))?;
         let mean = x.mean_keepdim(D::Minus1)?;
         let centred = x.broadcast_sub(&mean)?;
         let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
@@ -219,10 +230,11 @@ pub fn rope(x: &Tensor, positions: &[i64]) -> Result<Tensor, NetError> {
         }
     }
     let device = x.device();
-    let cos = Tensor::from_vec(cos, (1, seq, half), device)?;
-    let sin = Tensor::from_vec(sin, (1, seq, half), device)?;
     let dtype = x.dtype();
-    let xf = x.to_dtype(DType::F32)?;
+    let wide = accumulate_dtype(dtype);
+    let cos = Tensor::from_vec(cos, (1, seq, half), device)?.to_dtype(wide)?;
+    let sin = Tensor::from_vec(sin, (1, seq, half), device)?.to_dtype(wide)?;
+    let xf = x.to_dtype(wide)?;
     let x1 = xf.narrow(2, 0, half)?;
     let x2 = xf.narrow(2, half, half)?;
     let lo = (x1.broadcast_mul(&cos)? - x2.broadcast_mul(&sin)?)?;
@@ -237,7 +249,9 @@ pub const MASKED: f32 = -2.381_976_3e38;
 ///
 /// `q` is `[heads, sq, d]`, `k` and `v` are `[kv_heads, sk, d]`; `mask` (`[sq, sk]`, true
 /// where a query may see a key) becomes an additive bias; `bias` (`[heads, sq, sk]`) is added
-/// to the logits (relative position bias). Softmax runs in f32. Returns `[heads, sq, d]`.
+/// to the logits (relative position bias). Softmax runs in [`accumulate_dtype`] and is the
+/// composed one, which records its gradient (candle's fused `softmax_last_dim` records none).
+/// Returns `[heads, sq, d]`.
 pub fn attention(
     q: &Tensor,
     k: &Tensor,
@@ -249,22 +263,25 @@ pub fn attention(
     let (kv_heads, sk, _) = k.dims3()?;
     let group = heads / kv_heads;
     let dtype = q.dtype();
+    let wide = accumulate_dtype(dtype);
     // [kv_heads, group * sq, d]: query heads sharing one key head are stacked.
     let qg = q.reshape((kv_heads, group * sq, d))?;
     let scale = (d as f64).powf(-0.5);
-    let logits = (qg.matmul(&k.t()?)?.to_dtype(DType::F32)? * scale)?;
+    let logits = (qg.matmul(&k.t()?)?.to_dtype(wide)? * scale)?;
     let mut logits = logits.reshape((heads, sq, sk))?;
     if let Some(b) = bias {
-        logits = logits.broadcast_add(&b.to_dtype(DType::F32)?)?;
+        logits = logits.broadcast_add(&b.to_dtype(wide)?)?;
     }
     if let Some(m) = mask {
-        let additive = m.where_cond(
-            &Tensor::zeros((sq, sk), DType::F32, q.device())?,
-            &Tensor::full(MASKED, (sq, sk), q.device())?,
-        )?;
+        let additive = m
+            .where_cond(
+                &Tensor::zeros((sq, sk), DType::F32, q.device())?,
+                &Tensor::full(MASKED, (sq, sk), q.device())?,
+            )?
+            .to_dtype(wide)?;
         logits = logits.broadcast_add(&additive)?;
     }
-    let probs = candle_nn::ops::softmax_last_dim(&logits)?.to_dtype(dtype)?;
+    let probs = candle_nn::ops::softmax(&logits, D::Minus1)?.to_dtype(dtype)?;
     let probs = probs.reshape((kv_heads, group * sq, sk))?;
     Ok(probs.matmul(v)?.reshape((heads, sq, d))?)
 }

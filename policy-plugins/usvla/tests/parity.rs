@@ -89,7 +89,7 @@ fn tiny_pi05_matches_lerobot_within_1e_4() {
         ultrasound: Some(Tensor::zeros((3, 224, 224), DType::F32, &dev).unwrap()),
     };
     let noise = &io["noise"];
-    let v = net.velocity(&inputs, noise, 1.0).unwrap();
+    let v = net.velocity(&inputs, noise, 1.0, false).unwrap();
     let err_v = max_abs_err(&v, &io["expected_velocity_t1"]);
     let actions = net.sample_actions(&inputs, noise, false).unwrap();
     let err = max_abs_err(&actions, &io["expected_actions"]);
