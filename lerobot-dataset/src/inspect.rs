@@ -35,7 +35,7 @@ const PNG_SIGNATURE: [u8; 8] = [0x89, b'P', b'N', b'G', 0x0d, 0x0a, 0x1a, 0x0a];
 
 /// What a feature of `info.json` says its column holds.
 #[derive(Debug, Clone, PartialEq)]
-enum Kind {
+pub(crate) enum Kind {
     /// A column of this Arrow type (scalar or fixed size list).
     Plain { data_type: DataType, len: usize },
     /// A PNG image column of this size.
@@ -43,12 +43,12 @@ enum Kind {
 }
 
 /// The parts of `info.json` the checks need.
-struct InfoView {
+pub(crate) struct InfoView {
     fps: u32,
     total_episodes: u64,
     total_frames: u64,
-    total_tasks: u64,
-    features: Vec<(String, Kind)>,
+    pub(crate) total_tasks: u64,
+    pub(crate) features: Vec<(String, Kind)>,
 }
 
 /// One episode as found in the data files.
@@ -104,7 +104,7 @@ pub fn inspect(root: &Path) -> Result<DatasetSummary, DatasetError> {
 }
 
 /// Reads and parses a JSON file of bounded size.
-fn read_json(path: &Path) -> Result<Json, DatasetError> {
+pub(crate) fn read_json(path: &Path) -> Result<Json, DatasetError> {
     let file = File::open(path).map_err(io_err(path))?;
     let mut text = Vec::new();
     file.take(MAX_JSON_BYTES + 1)
@@ -143,7 +143,7 @@ fn scalar_type(dtype: &str) -> Option<DataType> {
 }
 
 /// Parses `meta/info.json`.
-fn parse_info(path: &Path, info: &Json) -> Result<InfoView, DatasetError> {
+pub(crate) fn parse_info(path: &Path, info: &Json) -> Result<InfoView, DatasetError> {
     let version = info.get("codebase_version").and_then(Json::as_str);
     if version != Some(CODEBASE_VERSION) {
         return Err(layout(
@@ -268,13 +268,15 @@ fn parse_info(path: &Path, info: &Json) -> Result<InfoView, DatasetError> {
 }
 
 /// Opens a parquet file for batched reading.
-fn open_parquet(path: &Path) -> Result<ParquetRecordBatchReaderBuilder<File>, DatasetError> {
+pub(crate) fn open_parquet(
+    path: &Path,
+) -> Result<ParquetRecordBatchReaderBuilder<File>, DatasetError> {
     let file = File::open(path).map_err(io_err(path))?;
     ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq_err(path))
 }
 
 /// Every batch of a parquet file.
-fn batches(
+pub(crate) fn batches(
     path: &Path,
     builder: ParquetRecordBatchReaderBuilder<File>,
 ) -> Result<impl Iterator<Item = Result<RecordBatch, DatasetError>> + '_, DatasetError> {
@@ -286,7 +288,7 @@ fn batches(
 }
 
 /// An int64 column of `batch`, without nulls.
-fn int_col<'b>(
+pub(crate) fn int_col<'b>(
     path: &Path,
     batch: &'b RecordBatch,
     name: &str,
@@ -305,7 +307,7 @@ fn int_col<'b>(
 
 /// Reads `meta/tasks.parquet`: row `i` must be task_index `i`, the task
 /// string being the pandas index column.
-fn read_tasks(path: &Path, total_tasks: u64) -> Result<Vec<String>, DatasetError> {
+pub(crate) fn read_tasks(path: &Path, total_tasks: u64) -> Result<Vec<String>, DatasetError> {
     let builder = open_parquet(path)?;
     let pandas = builder.schema().metadata().get("pandas").ok_or_else(|| {
         layout(path, "no `pandas` schema metadata: pandas would give a RangeIndex and lerobot would lose the task strings")
@@ -364,7 +366,7 @@ fn read_tasks(path: &Path, total_tasks: u64) -> Result<Vec<String>, DatasetError
 }
 
 /// Sorted relative paths of `dir/*/*.parquet` (what lerobot globs).
-fn nested_parquet_files(root: &Path, dir: &str) -> Result<Vec<String>, DatasetError> {
+pub(crate) fn nested_parquet_files(root: &Path, dir: &str) -> Result<Vec<String>, DatasetError> {
     let base = root.join(dir);
     let mut out = Vec::new();
     for entry in fs::read_dir(&base).map_err(io_err(&base))? {

@@ -12,7 +12,7 @@
 //!
 //! Use [`DatasetWriter`] to export (`create`, then `begin_episode` /
 //! `push_frame` / `end_episode` or `discard_episode`, then `finish`) and
-//! [`inspect`] to verify a directory.
+//! [`inspect`] to verify a directory, [`read_frames`] to read every frame back (training).
 //!
 //! What this crate must never do:
 //! - leave a directory at `root` that looks complete after a failure: all
@@ -32,12 +32,14 @@ mod columns;
 mod error;
 mod inspect;
 mod meta;
+mod reader;
 mod spec;
 mod stats;
 mod writer;
 
 pub use error::DatasetError;
 pub use inspect::inspect;
+pub use reader::{Frame, read_frames};
 pub use spec::{
     DatasetSpec, DatasetSummary, EpisodeSummary, FeatureKind, FeatureSpec, RgbImage, Value,
     WriterOptions,

@@ -50,6 +50,7 @@ pub mod session;
 pub mod setup;
 pub mod state;
 pub mod survey;
+pub mod training;
 pub mod twin_frames;
 pub mod world;
 

@@ -28,6 +28,8 @@ enum Command {
     Campaign(commands::campaign::CampaignArgs),
     /// Expert demonstrations in the virtual patient as a LeRobot v3.0 dataset.
     Record(commands::record::RecordArgs),
+    /// Train the US-VLA network on recorded demonstrations (flow matching, as pi0.5 trains).
+    Train(commands::train::TrainArgs),
     /// The safety filter as a command-line tool.
     #[command(subcommand)]
     Safety(commands::safety::SafetyCommand),
@@ -60,6 +62,7 @@ fn main() -> ExitCode {
         Command::Eval(args) => commands::eval::run(&args),
         Command::Campaign(args) => commands::campaign::run(&args),
         Command::Record(args) => commands::record::run(&args),
+        Command::Train(args) => commands::train::run(&args),
         Command::Safety(command) => commands::safety::run(command),
         Command::Policy(args) => commands::policy::run(args).map(|()| ExitCode::SUCCESS),
         Command::Sim(command) => commands::sim::run(command).map(|()| ExitCode::SUCCESS),

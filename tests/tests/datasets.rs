@@ -3,10 +3,14 @@
 //! --lerobot` on the logs it kept. Each episode asserts what it names: the expert reached the
 //! view, and the dataset holds one frame per scan tick of the session's own log.
 
+use policy_api::{Image, Observation, Policy};
 use std::path::{Path, PathBuf};
 use supervisor::dataset::{ExportError, ExportOptions, export_log, spec};
 use supervisor::recording::{RecordPlan, record};
+use supervisor::training::{TrainPlan, Variant, train};
 use system_tests::{builtin, scratch};
+use usvla_net::candle_core::{DType, Device};
+use usvla_net::{NetConfig, UsvlaPolicy};
 
 fn plan(out: PathBuf, keep_logs: Option<PathBuf>) -> RecordPlan {
     RecordPlan {
@@ -252,4 +256,117 @@ fn a_perturbed_demonstration_still_reaches_the_view_and_records_the_experts_own_
         "{displaced} of {ticks} scan ticks displaced by a bump"
     );
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn train_plan(dataset: &Path, out: PathBuf, steps: u64, resume: bool) -> TrainPlan {
+    TrainPlan {
+        dataset: dataset.to_path_buf(),
+        config: NetConfig::micro(),
+        variant: Variant::Full,
+        out,
+        steps,
+        schedule_steps: 4,
+        batch: 4,
+        seed: 3,
+        frame_stride: 5,
+        checkpoint_every: 2,
+        resume,
+        peak_lr: 1e-3,
+        workers: 2,
+        command: "system test".into(),
+    }
+}
+
+#[test]
+fn a_recorded_demonstration_trains_a_policy_that_loads_and_a_resumed_run_is_the_unbroken_one() {
+    let dir = scratch("datasets-train");
+    let demos = dir.join("demos");
+    let recorded = record(&plan(demos.clone(), None), &builtin, &|_, _| {}).expect("record");
+    assert_eq!(recorded.episodes, 1, "{:?}", recorded.dropped);
+
+    let unbroken = dir.join("unbroken");
+    let report = train(&train_plan(&demos, unbroken.clone(), 4, false), &mut |_| {}).unwrap();
+    assert_eq!(report.steps_run, 4);
+    assert_eq!(report.samples as u64, recorded.frames.div_ceil(5));
+    let (first, last) = report.first_and_last_loss.unwrap();
+    assert!(first.is_finite() && last.is_finite());
+
+    // Two steps, then two more from the checkpoint: the same weights and loss log, bit for bit.
+    let broken = dir.join("broken");
+    train(&train_plan(&demos, broken.clone(), 2, false), &mut |_| {}).unwrap();
+    let refused = train(&train_plan(&demos, broken.clone(), 4, false), &mut |_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(refused.contains("--resume"), "{refused}");
+    let resumed = train(&train_plan(&demos, broken.clone(), 4, true), &mut |_| {}).unwrap();
+    assert_eq!(resumed.steps_run, 2);
+    for file in ["model.safetensors", "optimizer.safetensors", "loss.csv"] {
+        assert!(
+            std::fs::read(unbroken.join(file)).unwrap()
+                == std::fs::read(broken.join(file)).unwrap(),
+            "{file} differs between the unbroken and the resumed run"
+        );
+    }
+    assert!(unbroken.join("loss.png").is_file());
+    let provenance: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(unbroken.join("training.json")).unwrap()).unwrap();
+    assert_eq!(provenance["dataset_sha256"], report.dataset_sha256.as_str());
+    assert_eq!(provenance["steps_taken"], 4);
+
+    // The probe points down, so the roll sits near +-pi: its quantiles span the
+    // demonstration's few degrees (centring across the wrap itself is pinned by the unit test
+    // `training::tests::quantiles_interpolate_and_angles_are_centred_on_their_circular_mean`).
+    let stats: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(unbroken.join("norm_stats.json")).unwrap()).unwrap();
+    for key in ["state", "actions"] {
+        let s = &stats["norm_stats"][key];
+        let span = s["q99"][3].as_f64().unwrap() - s["q01"][3].as_f64().unwrap();
+        assert!((0.0..1.0).contains(&span), "{key} roll spans {span} rad");
+    }
+
+    // The checkpoint is a policy: the first recorded observation gives a finite chunk.
+    let mut policy = UsvlaPolicy::load(&unbroken, &Device::Cpu, DType::F32).unwrap();
+    let mut observation = None;
+    lerobot_dataset::read_frames::<lerobot_dataset::DatasetError>(&demos, |frame| {
+        if observation.is_none() {
+            observation = Some(observation_of(&frame));
+        }
+        Ok(())
+    })
+    .unwrap();
+    let chunk = policy.infer(&observation.unwrap()).unwrap();
+    assert_eq!(chunk.actions.len(), NetConfig::micro().chunk_length);
+    assert!(chunk.actions.iter().flatten().all(|v| v.is_finite()));
+}
+
+/// A policy observation from a dataset frame (pose as recorded: position and rotation vector,
+/// converted to roll-pitch-yaw).
+fn observation_of(frame: &lerobot_dataset::Frame<'_>) -> Observation {
+    let image = |name: &str| {
+        frame
+            .image(name)
+            .map(|i| Image::new(i.height as usize, i.width as usize, 3, i.data.clone()).unwrap())
+    };
+    let pose: Vec<f64> = frame
+        .vector("observation.state")
+        .unwrap()
+        .iter()
+        .map(|&v| f64::from(v))
+        .collect();
+    let rpy = policy_api::rotation::convert(
+        policy_api::RotationConvention::RotationVector,
+        policy_api::RotationConvention::RollPitchYaw,
+        &pose[3..],
+    )
+    .unwrap();
+    Observation {
+        tick: frame.frame_index,
+        robot_time_s: 0.0,
+        prompt: frame.task.to_string(),
+        state: [&pose[..3], &rpy[..]].concat(),
+        side_camera: image("observation.images.side"),
+        wrist_camera: image("observation.images.wrist"),
+        ultrasound: image("observation.images.ultrasound"),
+        wrench: [0.0; 6],
+    }
 }

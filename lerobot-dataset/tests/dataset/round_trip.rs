@@ -7,7 +7,10 @@ use std::sync::Arc;
 use arrow_array::cast::AsArray;
 use arrow_array::types::Float32Type;
 use arrow_schema::{DataType, Field, Fields};
-use lerobot_dataset::{DatasetWriter, EpisodeSummary, RgbImage, Value, WriterOptions, inspect};
+use lerobot_dataset::{
+    DatasetError, DatasetWriter, EpisodeSummary, RgbImage, Value, WriterOptions, inspect,
+    read_frames,
+};
 use parquet::file::reader::{FileReader, SerializedFileReader};
 use serde_json::{Value as Json, json};
 
@@ -79,6 +82,7 @@ fn round_trip_small_dataset() {
     assert_eq!(inspect(&root).unwrap(), summary);
 
     check_data(&root, n);
+    check_read_back(&root, n);
     check_info(&root, n);
     check_tasks(&root);
     check_episodes(&root);
@@ -99,6 +103,35 @@ fn round_trip_small_dataset() {
         readme.ends_with("## Provenance\n\nRecorded on the bench | twin.\n"),
         "{readme}"
     );
+}
+
+/// `read_frames` gives back every frame as written, in order, with its task.
+fn check_read_back(root: &std::path::Path, n: u64) {
+    let mut g = 0u64;
+    let mut episode_starts = vec![0u64];
+    for (_, len) in EPISODES {
+        episode_starts.push(episode_starts.last().unwrap() + len);
+    }
+    let summary = read_frames::<DatasetError>(root, |frame| {
+        let e = frame.episode_index;
+        let f = frame.frame_index;
+        assert_eq!(episode_starts[e as usize] + f, g);
+        assert_eq!(frame.task, EPISODES[e as usize].0);
+        let (state, action, img, force) = frame_values(g, e, f);
+        assert_eq!(frame.vector("observation.state"), Some(state.as_slice()));
+        assert_eq!(frame.vector("action"), Some(action.as_slice()));
+        assert_eq!(frame.vector("observation.force"), Some(&[force][..]));
+        assert_eq!(frame.image("observation.images.cam"), Some(&img));
+        g += 1;
+        Ok(())
+    })
+    .unwrap();
+    assert_eq!((g, summary.frames), (n, n));
+    // A visitor's error stops the read and comes back as it was.
+    let stopped = read_frames(root, |_| {
+        Err::<(), _>(DatasetError::InvalidSpec("stop".into()))
+    });
+    assert!(stopped.unwrap_err().to_string().contains("stop"));
 }
 
 fn check_data(root: &std::path::Path, n: u64) {

@@ -233,13 +233,86 @@ impl NetConfig {
         }
     }
 
-    /// A preset by name (`full` or `tiny`).
+    /// The size trained on a 2-core CPU (`../shared/notes/training.md`, configuration S):
+    /// 64 px camera and ultrasound images in 16 px patches (16 tokens each), every tower
+    /// width 128 and depth 4 with MLPs of 512, four query heads over one key head of 32,
+    /// a 32-token prompt, the tiny word-level vocabulary.
+    pub fn small() -> Self {
+        let gemma = GemmaConfig {
+            width: 128,
+            depth: 4,
+            heads: 4,
+            kv_heads: 1,
+            head_dim: 32,
+            mlp_dim: 512,
+        };
+        Self {
+            name: "small".into(),
+            vision: VisionConfig {
+                image_size: 64,
+                patch_size: 16,
+                width: 128,
+                depth: 4,
+                heads: 4,
+                mlp_dim: 512,
+            },
+            prefix: gemma.clone(),
+            expert: gemma,
+            usfm: UsfmConfig {
+                variant: UsfmVariant::Beit,
+                image_size: 64,
+                patch_size: 16,
+                width: 128,
+                depth: 4,
+                heads: 4,
+                mlp_dim: 512,
+                token_grid: 4,
+            },
+            fusion: FusionConfig {
+                heads: 4,
+                ffn_dim: 512,
+            },
+            max_token_len: 32,
+            ..Self::tiny()
+        }
+    }
+
+    /// Every tower at its smallest (one layer of width 16, 28 px camera images of 4 tokens, a
+    /// 4-step chunk): for tests of training that must run in seconds.
+    pub fn micro() -> Self {
+        let mut c = Self::tiny();
+        c.name = "micro".into();
+        c.vision.image_size = 28;
+        c.vision.width = 16;
+        c.vision.depth = 1;
+        c.vision.mlp_dim = 32;
+        for g in [&mut c.prefix, &mut c.expert] {
+            g.width = 16;
+            g.depth = 1;
+            g.head_dim = 8;
+            g.mlp_dim = 32;
+        }
+        c.usfm.image_size = 32;
+        c.usfm.width = 16;
+        c.usfm.depth = 1;
+        c.usfm.mlp_dim = 32;
+        c.usfm.token_grid = 2;
+        c.fusion.ffn_dim = 32;
+        c.max_token_len = 8;
+        c.chunk_length = 4;
+        c.max_action_dim = 8;
+        c
+    }
+
+    /// A preset by name (`full`, `small`, `tiny` or `micro`).
     pub fn preset(name: &str) -> Result<Self, NetError> {
         match name {
             "full" => Ok(Self::full()),
+            "small" => Ok(Self::small()),
             "tiny" => Ok(Self::tiny()),
+            "micro" => Ok(Self::micro()),
             other => Err(NetError::Config(format!(
-                "unknown preset {other:?}: expected full or tiny"
+                "unknown preset {other:?}: expected full, small, tiny or micro"
             ))),
         }
     }

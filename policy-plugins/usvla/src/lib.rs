@@ -21,6 +21,7 @@ pub mod config;
 pub mod model;
 pub mod nn;
 pub mod norm;
+pub mod observe;
 pub mod policy;
 pub mod preprocess;
 pub mod tokenize;

@@ -21,8 +21,8 @@ use crate::config::NetConfig;
 use crate::model::{NetInputs, UsvlaNet};
 use crate::nn::Init;
 use crate::norm::NormStats;
-use crate::preprocess::{Rgb, resize_with_pad, to_tensor, ultrasound};
-use crate::tokenize::{PromptTokenizer, prompt_text, tiny_tokenizer_json};
+use crate::observe::Preprocessor;
+use crate::tokenize::tiny_tokenizer_json;
 
 /// Seed of the flow-matching noise stream when none is given.
 pub const DEFAULT_NOISE_SEED: u64 = 0;
@@ -79,8 +79,7 @@ pub fn init_checkpoint(
 /// The native US-VLA policy.
 pub struct UsvlaPolicy {
     net: UsvlaNet,
-    stats: NormStats,
-    tokenizer: PromptTokenizer,
+    preprocessor: Preprocessor,
     weights_sha256: String,
     noise_seed: u64,
     rng: ChaCha8Rng,
@@ -96,12 +95,10 @@ impl UsvlaPolicy {
         if loader.unused() > 0 {
             tracing::debug!(unused = loader.unused(), "checkpoint tensors not used");
         }
-        let stats = NormStats::from_json(&files.norm_stats, config.state_dim, config.action_dim)?;
-        let tokenizer = PromptTokenizer::from_bytes(&files.tokenizer, config.vocab_size)?;
+        let preprocessor = Preprocessor::new(&config, &files.norm_stats, &files.tokenizer, device)?;
         Ok(Self {
             net,
-            stats,
-            tokenizer,
+            preprocessor,
             weights_sha256: files.weights_sha256,
             noise_seed: DEFAULT_NOISE_SEED,
             rng: ChaCha8Rng::seed_from_u64(DEFAULT_NOISE_SEED),
@@ -121,53 +118,7 @@ impl UsvlaPolicy {
 
     /// Preprocesses an observation into network inputs.
     pub fn prepare(&self, observation: &Observation) -> Result<NetInputs, NetError> {
-        let c = self.net.config();
-        if observation.state.len() < c.state_dim {
-            return Err(NetError::Input(format!(
-                "state has {} values, expected {}",
-                observation.state.len(),
-                c.state_dim
-            )));
-        }
-        let state = &observation.state[..c.state_dim];
-        if let Some(i) = state.iter().position(|v| !v.is_finite()) {
-            return Err(NetError::Input(format!("state[{i}] is not finite")));
-        }
-        let normalized = self.stats.state()?.normalize(state);
-        let text = prompt_text(&observation.prompt, &normalized);
-        let (tokens, token_valid) = self.tokenizer.encode(&text, c.max_token_len)?;
-        let device = self.net.device();
-        let side = c.vision.image_size;
-        let cameras = [&observation.side_camera, &observation.wrist_camera];
-        let mut images = Vec::with_capacity(c.num_cameras);
-        let mut image_valid = Vec::with_capacity(c.num_cameras);
-        for i in 0..c.num_cameras {
-            match cameras.get(i).and_then(|c| c.as_ref()) {
-                Some(image) => {
-                    let rgb = resize_with_pad(&Rgb::from_image(image)?, side);
-                    images.push(to_tensor(&rgb, device)?);
-                    image_valid.push(true);
-                }
-                None => {
-                    images.push(Tensor::full(-1f32, (3, side, side), device)?);
-                    image_valid.push(false);
-                }
-            }
-        }
-        let ultrasound = match &observation.ultrasound {
-            Some(image) => Some(to_tensor(
-                &ultrasound(&Rgb::from_image(image)?, c.usfm.image_size),
-                device,
-            )?),
-            None => None,
-        };
-        Ok(NetInputs {
-            images,
-            image_valid,
-            tokens,
-            token_valid,
-            ultrasound,
-        })
+        self.preprocessor.prepare(observation)
     }
 
     /// Draws `[chunk, max_action_dim]` standard normal noise from the policy's stream.
@@ -207,7 +158,7 @@ impl UsvlaPolicy {
         let inputs = self.prepare(observation)?;
         let x = self.net.sample_actions(&inputs, noise, true)?;
         let rows: Vec<Vec<f32>> = x.to_dtype(DType::F32)?.to_vec2()?;
-        let stats = self.stats.actions()?;
+        let stats = self.preprocessor.stats().actions()?;
         let dim = self.net.config().action_dim;
         Ok(rows
             .iter()

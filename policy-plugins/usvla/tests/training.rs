@@ -11,37 +11,15 @@ use usvla_net::checkpoint::{CheckpointFiles, safetensors_bytes};
 use usvla_net::model::NetInputs;
 use usvla_net::nn::{Init, WEIGHT};
 use usvla_net::norm::NormStats;
-use usvla_net::tokenize::{TINY_VOCAB_SIZE, tiny_tokenizer_json};
+use usvla_net::tokenize::tiny_tokenizer_json;
 use usvla_net::train::{
     AdamW, AdamWConfig, FlowDraw, ParamStore, RunSettings, TrainSample, Trainer, flow_matching_loss,
 };
 use usvla_net::{InitOptions, NetConfig, UsvlaNet, UsvlaPolicy, init_checkpoint};
 
-/// Every tower at its smallest (one layer, width 16, 4 image tokens per camera, a 4-step
-/// chunk), so that a debug build and the f64 finite differences stay fast.
+/// The micro preset with three action and state dimensions, so that padding is exercised.
 fn micro() -> NetConfig {
-    let mut c = NetConfig::tiny();
-    c.name = "micro".into();
-    c.vision.image_size = 28;
-    c.vision.width = 16;
-    c.vision.depth = 1;
-    c.vision.mlp_dim = 32;
-    for g in [&mut c.prefix, &mut c.expert] {
-        g.width = 16;
-        g.depth = 1;
-        g.head_dim = 8;
-        g.mlp_dim = 32;
-    }
-    c.usfm.image_size = 32;
-    c.usfm.width = 16;
-    c.usfm.depth = 1;
-    c.usfm.mlp_dim = 32;
-    c.usfm.token_grid = 2;
-    c.fusion.ffn_dim = 32;
-    c.vocab_size = TINY_VOCAB_SIZE;
-    c.max_token_len = 8;
-    c.chunk_length = 4;
-    c.max_action_dim = 8;
+    let mut c = NetConfig::micro();
     c.action_dim = 3;
     c.state_dim = 3;
     c.validate().unwrap();
@@ -131,6 +109,7 @@ fn settings(seed: u64) -> RunSettings {
             final_lr: 1e-3,
             ..AdamWConfig::default()
         },
+        workers: 2,
     }
 }
 

@@ -10,6 +10,7 @@ pub mod run;
 pub mod safety;
 pub mod sensors;
 pub mod sim;
+pub mod train;
 pub mod twin;
 pub mod usvla_net;
 

@@ -18,6 +18,7 @@ mod store;
 
 use std::path::Path;
 
+use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -35,6 +36,7 @@ use crate::checkpoint::{
 use crate::config::NetConfig;
 use crate::model::{NetInputs, UsvlaNet};
 use crate::nn::Init;
+use crate::observe::{ImageInputs, Preprocessor};
 
 /// Optimiser moments in a training checkpoint.
 pub const OPTIMISER_FILE: &str = "optimizer.safetensors";
@@ -42,6 +44,9 @@ pub const OPTIMISER_FILE: &str = "optimizer.safetensors";
 pub const TRAINER_FILE: &str = "trainer.json";
 /// Format tag of [`TRAINER_FILE`].
 pub const TRAINER_FORMAT: &str = "usvla-trainer/1";
+
+/// Key mixed into the seed of the batch-index stream.
+pub const BATCH_STREAM_KEY: u64 = 0x0BA7_C4E5;
 
 /// One training example: an observation and the action chunk that followed it.
 #[derive(Clone, Debug)]
@@ -52,6 +57,34 @@ pub struct TrainSample {
     pub actions: Tensor,
     /// Per chunk step, whether it is a recorded action (false past the episode's end).
     pub action_valid: Vec<bool>,
+}
+
+impl TrainSample {
+    /// A sample from a recorded observation: the task and state (in the policy's convention)
+    /// written into the prompt, already prepared images, and the chunk of recorded actions
+    /// that starts at the observation (up to `chunk_length` rows; fewer at an episode's end).
+    pub fn new(
+        preprocessor: &Preprocessor,
+        task: &str,
+        state: &[f64],
+        images: ImageInputs,
+        actions: &[Vec<f64>],
+    ) -> Result<Self, NetError> {
+        let (tokens, token_valid) = preprocessor.prompt(task, state)?;
+        let (images, image_valid, ultrasound) = images;
+        let (actions, action_valid) = preprocessor.action_target(actions)?;
+        Ok(Self {
+            inputs: NetInputs {
+                images,
+                image_valid,
+                tokens,
+                token_valid,
+                ultrasound,
+            },
+            actions,
+            action_valid,
+        })
+    }
 }
 
 /// The flow time and noise of one sample.
@@ -146,6 +179,15 @@ pub struct RunSettings {
     pub use_fusion: bool,
     /// Optimiser and schedule.
     pub optimiser: AdamWConfig,
+    /// Parts the batch is split into, each part's loss and gradient computed on its own
+    /// thread and the gradients summed in part order. Fixed per run (not per machine), so a
+    /// run's numbers do not depend on the core count.
+    #[serde(default = "default_workers")]
+    pub workers: usize,
+}
+
+fn default_workers() -> usize {
+    2
 }
 
 #[derive(Serialize, Deserialize)]
@@ -224,24 +266,84 @@ impl Trainer {
         rng
     }
 
-    /// One step: draws a time and noise per sample from this step's stream, computes the loss,
-    /// back-propagates and updates. A non-finite loss leaves the weights as they were.
+    /// The samples of step `step`'s batch: `batch` indices below `population`, drawn with
+    /// replacement from stream `step` of the seed mixed with [`BATCH_STREAM_KEY`] (so that
+    /// batches and flow draws never share a stream).
+    pub fn batch_indices(&self, step: u64, batch: usize, population: usize) -> Vec<usize> {
+        let mut rng = ChaCha8Rng::seed_from_u64(self.settings.seed ^ BATCH_STREAM_KEY);
+        rng.set_stream(step);
+        (0..batch)
+            .map(|_| rng.random_range(0..population.max(1)))
+            .collect()
+    }
+
+    /// One step: draws a time and noise per sample from this step's stream, computes the loss
+    /// and its gradient (the batch split into [`RunSettings::workers`] parts computed in
+    /// parallel) and updates. A non-finite loss leaves the weights as they were.
     pub fn step(&mut self, batch: &[TrainSample]) -> Result<TrainStep, NetError> {
+        if batch.is_empty() {
+            return Err(NetError::Training("an empty batch".into()));
+        }
         let net = self.network()?;
         let mut rng = self.step_rng(self.steps_taken());
         let draws = batch
             .iter()
             .map(|_| FlowDraw::sample(&mut rng, &self.config, net.device(), net.dtype()))
             .collect::<Result<Vec<_>, _>>()?;
-        let loss = flow_matching_loss(&net, batch, &draws, self.settings.use_fusion)?;
-        let value = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
-        if !value.is_finite() {
-            return Err(NetError::Training(format!(
-                "loss is {value} at step {}; the step was not applied",
-                self.steps_taken()
-            )));
+        let part = batch.len().div_ceil(self.settings.workers.max(1));
+        let fusion = self.settings.use_fusion;
+        let share = |b: &[TrainSample]| b.len() as f64 / batch.len() as f64;
+        let parts: Vec<Result<(f64, GradStore), NetError>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = batch
+                .chunks(part)
+                .zip(draws.chunks(part))
+                .map(|(b, d)| {
+                    let net = &net;
+                    scope.spawn(move || {
+                        let loss = (flow_matching_loss(net, b, d, fusion)? * share(b))?;
+                        let value = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+                        if !value.is_finite() {
+                            return Err(NetError::Training(format!("loss is {value}")));
+                        }
+                        Ok((value, loss.backward()?))
+                    })
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| {
+                    h.join()
+                        .unwrap_or_else(|_| Err(NetError::Training("a worker panicked".into())))
+                })
+                .collect()
+        });
+        let mut value = 0.0;
+        let mut total: Option<GradStore> = None;
+        for part in parts {
+            let (v, grads) = part.map_err(|e| {
+                NetError::Training(format!(
+                    "{e} at step {}; the step was not applied",
+                    self.steps_taken()
+                ))
+            })?;
+            value += v;
+            total = Some(match total {
+                None => grads,
+                Some(mut sum) => {
+                    for var in self.store.vars().values() {
+                        if let Some(g) = grads.get(var) {
+                            let added = match sum.get(var) {
+                                Some(s) => (s + g)?,
+                                None => g.clone(),
+                            };
+                            sum.insert(var, added);
+                        }
+                    }
+                    sum
+                }
+            });
         }
-        let grads = loss.backward()?;
+        let grads = total.ok_or_else(|| NetError::Training("an empty batch".into()))?;
         let update = self.optimiser.step(&self.store, &grads)?;
         Ok(TrainStep {
             loss: value,

@@ -1,0 +1,144 @@
+//! `usvla train`: flow-matching behaviour cloning of the US-VLA network on a `usvla record`
+//! dataset, with checkpoints, resume, a progress bar and a loss curve.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Args, ValueEnum};
+use serde_json::json;
+use supervisor::training::{self, TrainPlan, Variant};
+use usvla_net::NetConfig;
+
+/// The inputs the network learns from.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum VariantArg {
+    /// USFM ultrasound tokens fused into the action expert (the full US-VLA).
+    Full,
+    /// Cameras and language only.
+    NoUs,
+}
+
+/// Options of `usvla train`.
+#[derive(Args)]
+pub struct TrainArgs {
+    /// The LeRobot v3.0 dataset directory (`usvla record --out`).
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Network preset: small (trains on a CPU), tiny (tests) or full.
+    #[arg(long, default_value = "small")]
+    pub config: String,
+    /// Which inputs the network uses.
+    #[arg(long, value_enum, default_value_t = VariantArg::Full)]
+    pub variant: VariantArg,
+    /// Checkpoint directory (`usvla demo --policy usvla:DIR` loads it); must not exist unless
+    /// --resume.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Optimiser steps to have taken when the command ends (with --resume: in all).
+    #[arg(long, default_value_t = 6000)]
+    pub steps: u64,
+    /// Length of the learning-rate schedule in steps (default: --steps); train part of a run
+    /// now and --resume it later with the same schedule.
+    #[arg(long)]
+    pub schedule_steps: Option<u64>,
+    /// Samples per step.
+    #[arg(long, default_value_t = 16)]
+    pub batch: usize,
+    /// Seed of the weights, batches and flow-matching draws.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Every N-th frame of an episode is a training observation.
+    #[arg(long, default_value_t = 3)]
+    pub frame_stride: usize,
+    /// Steps between checkpoints.
+    #[arg(long, default_value_t = 200)]
+    pub checkpoint_every: u64,
+    /// Peak learning rate (linear warm-up over 5 % of the schedule, cosine decay to a tenth).
+    #[arg(long, default_value_t = 3e-4)]
+    pub lr: f64,
+    /// Threads each batch's gradient is computed on; part of the run's settings, so the
+    /// numbers do not depend on the machine.
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+    /// Go on from the checkpoint in --out (the same steps as an unbroken run).
+    #[arg(long)]
+    pub resume: bool,
+}
+
+/// The environment variables candle sizes its CPU thread pool by.
+const POOL_VARIABLES: [&str; 2] = ["CANDLE_NUM_THREADS", "RAYON_NUM_THREADS"];
+
+/// The trainer spreads a batch over `--workers` threads itself. candle's own pool serialises
+/// its callers and re-reads the CPU topology on every matrix product, so with it sized to the
+/// cores the workers wait on each other: on this 2-core machine a `small` step of 8 samples
+/// took 0.85 s with the pool at 2 threads and 0.36 s at 1. The pool's size is read from the
+/// environment only, and setting the environment inside a running process is not allowed
+/// here (it is `unsafe`), so where neither variable is set the command runs itself again
+/// with both set to 1.
+fn rerun_with_a_single_threaded_pool() -> anyhow::Result<Option<ExitCode>> {
+    if POOL_VARIABLES.iter().any(|v| std::env::var_os(v).is_some()) {
+        return Ok(None);
+    }
+    let exe = std::env::current_exe()?;
+    let mut command = std::process::Command::new(exe);
+    command.args(std::env::args_os().skip(1));
+    for variable in POOL_VARIABLES {
+        command.env(variable, "1");
+    }
+    let status = command.status()?;
+    Ok(Some(match status.code() {
+        Some(0) => ExitCode::SUCCESS,
+        Some(code) => ExitCode::from(u8::try_from(code).unwrap_or(1)),
+        None => ExitCode::FAILURE,
+    }))
+}
+
+/// Trains.
+pub fn run(args: &TrainArgs) -> anyhow::Result<ExitCode> {
+    if let Some(code) = rerun_with_a_single_threaded_pool()? {
+        return Ok(code);
+    }
+    let plan = TrainPlan {
+        dataset: args.dataset.clone(),
+        config: NetConfig::preset(&args.config)?,
+        variant: match args.variant {
+            VariantArg::Full => Variant::Full,
+            VariantArg::NoUs => Variant::NoUltrasound,
+        },
+        out: args.out.clone(),
+        steps: args.steps,
+        schedule_steps: args.schedule_steps.unwrap_or(args.steps),
+        batch: args.batch,
+        seed: args.seed,
+        frame_stride: args.frame_stride,
+        checkpoint_every: args.checkpoint_every,
+        resume: args.resume,
+        peak_lr: args.lr,
+        workers: args.workers,
+        command: std::env::args().collect::<Vec<_>>().join(" "),
+    };
+    let bar = super::progress_bar(args.steps as usize, "steps");
+    let report = training::train(&plan, &mut |p| {
+        bar.set_position(p.step);
+        bar.set_message(format!(
+            "loss {:.4}, grad norm {:.3}, lr {:.2e}, {:.1} samples/s",
+            p.figures.loss,
+            p.figures.update.grad_norm,
+            p.figures.update.learning_rate,
+            p.samples_per_s
+        ));
+    })?;
+    bar.finish_and_clear();
+    super::print_json(&json!({
+        "out": plan.out.display().to_string(),
+        "episodes": report.episodes,
+        "samples": report.samples,
+        "parameters": report.parameters,
+        "steps_run": report.steps_run,
+        "first_loss": report.first_and_last_loss.map(|l| l.0),
+        "last_loss": report.first_and_last_loss.map(|l| l.1),
+        "samples_per_s": report.samples_per_s,
+        "dataset_sha256": report.dataset_sha256,
+    }))?;
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,612 @@
+//! `usvla train`'s engine: a LeRobot v3.0 dataset of `usvla record` into flow-matching
+//! samples, the seeded training loop of `usvla_net::train` with checkpoints and resume, the
+//! loss log and its curve.
+//!
+//! The dataset stores poses as rotation vectors; the US-VLA policy speaks absolute TCP poses in
+//! roll-pitch-yaw, so states and actions are converted here, and the statistics written into
+//! the checkpoint's `norm_stats.json` are the quantiles of the converted values (angles
+//! centred on their circular mean first, see `usvla_net::observe::centre_angles`).
+//!
+//! This module must never overwrite a directory it did not write (an existing `--out` is only
+//! taken up with `--resume`), and never leave a half-written checkpoint where a complete one
+//! was: a checkpoint is written beside the output and renamed over it.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use lerobot_dataset::{DatasetError, Frame, RgbImage, read_frames};
+use policy_api::rotation::convert;
+use policy_api::{Image, Observation, RotationConvention};
+use sha2::{Digest, Sha256};
+use thiserror::Error;
+use usvla_net::candle_core::{DType, Device};
+use usvla_net::norm::{NormStats, Stats};
+use usvla_net::observe::{ANGLE_DIMS, ImageInputs, Preprocessor, wrap_near};
+use usvla_net::tokenize::tiny_tokenizer_json;
+use usvla_net::train::{AdamWConfig, RunSettings, TrainSample, TrainStep, Trainer};
+use usvla_net::{NetConfig, NetError};
+
+use crate::plot::{Axis, Figure, PALETTE, Series, Style};
+
+/// The dataset features training reads (`crate::dataset::spec`).
+const STATE: &str = "observation.state";
+const ACTION: &str = "action";
+const SIDE: &str = "observation.images.side";
+const WRIST: &str = "observation.images.wrist";
+const ULTRASOUND: &str = "observation.images.ultrasound";
+
+/// Why training could not go on.
+#[derive(Debug, Error)]
+pub enum TrainError {
+    /// The dataset could not be read or lacks what training needs.
+    #[error("dataset {path}: {reason}")]
+    Dataset {
+        /// Dataset directory.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+    /// The network, the trainer or a checkpoint refused.
+    #[error(transparent)]
+    Net(#[from] NetError),
+    /// A file could not be written or read.
+    #[error("{path}: {error}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The failure.
+        error: std::io::Error,
+    },
+    /// A bad plan.
+    #[error("{0}")]
+    Plan(String),
+}
+
+impl From<DatasetError> for TrainError {
+    fn from(e: DatasetError) -> Self {
+        TrainError::Plan(e.to_string())
+    }
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
+    move |error| TrainError::Io {
+        path: path.to_path_buf(),
+        error,
+    }
+}
+
+/// Which inputs the network learns from (the paper's ablations).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum Variant {
+    /// The full US-VLA: USFM tokens fused into the expert's output.
+    Full,
+    /// Cameras and language only: the ultrasound branch never runs, so its zero-initialised
+    /// output projection stays zero and inference ignores the ultrasound image exactly.
+    NoUltrasound,
+}
+
+/// Everything one `usvla train` run needs.
+#[derive(Clone, Debug)]
+pub struct TrainPlan {
+    /// The LeRobot dataset directory.
+    pub dataset: PathBuf,
+    /// Network size.
+    pub config: NetConfig,
+    /// Inputs used.
+    pub variant: Variant,
+    /// Checkpoint directory.
+    pub out: PathBuf,
+    /// Optimiser steps to have taken when this invocation ends.
+    pub steps: u64,
+    /// Step at which the cosine schedule reaches its final rate (a new run's schedule; a
+    /// resumed run keeps the one it began with).
+    pub schedule_steps: u64,
+    /// Samples per step.
+    pub batch: usize,
+    /// Seed of the weights, the batches and the flow draws.
+    pub seed: u64,
+    /// Every `frame_stride`-th frame of an episode is a training observation (the action
+    /// chunks still use every frame).
+    pub frame_stride: usize,
+    /// Steps between checkpoints.
+    pub checkpoint_every: u64,
+    /// Go on from the checkpoint in `out`.
+    pub resume: bool,
+    /// Peak learning rate.
+    pub peak_lr: f64,
+    /// Threads a batch's gradient is computed on (fixed for the run).
+    pub workers: usize,
+    /// The command line, written into the checkpoint's `training.json`.
+    pub command: String,
+}
+
+/// A progress report after each step.
+#[derive(Clone, Copy, Debug)]
+pub struct TrainProgress {
+    /// Steps done.
+    pub step: u64,
+    /// Of.
+    pub steps: u64,
+    /// This step's figures.
+    pub figures: TrainStep,
+    /// Training samples per second over this run so far.
+    pub samples_per_s: f64,
+}
+
+/// What a finished run did.
+#[derive(Clone, Debug)]
+pub struct TrainReport {
+    /// Episodes and training observations read.
+    pub episodes: usize,
+    /// Training observations.
+    pub samples: usize,
+    /// Parameters.
+    pub parameters: usize,
+    /// Steps taken in this invocation.
+    pub steps_run: u64,
+    /// Loss of the first and the last step of this invocation.
+    pub first_and_last_loss: Option<(f64, f64)>,
+    /// Samples per second.
+    pub samples_per_s: f64,
+    /// SHA-256 over the dataset's files.
+    pub dataset_sha256: String,
+}
+
+/// One episode's poses in the policy's convention.
+#[derive(Default)]
+struct EpisodeRows {
+    task: String,
+    states: Vec<Vec<f64>>,
+    actions: Vec<Vec<f64>>,
+    /// `(frame, images)` of the frames that become training observations.
+    observations: Vec<(usize, ImageInputs)>,
+}
+
+fn to_image(rgb: &RgbImage) -> Result<Image, TrainError> {
+    Image::new(rgb.height as usize, rgb.width as usize, 3, rgb.data.clone())
+        .map_err(|e| TrainError::Plan(e.to_string()))
+}
+
+/// Position, then roll-pitch-yaw, from a dataset pose (position, rotation vector).
+fn pose_rpy(values: &[f32]) -> Result<Vec<f64>, String> {
+    if values.len() != 6 {
+        return Err(format!("a pose has {} values, expected 6", values.len()));
+    }
+    let v: Vec<f64> = values.iter().map(|&x| f64::from(x)).collect();
+    let rpy = convert(
+        RotationConvention::RotationVector,
+        RotationConvention::RollPitchYaw,
+        &v[3..],
+    )
+    .map_err(|e| e.to_string())?;
+    Ok([&v[..3], &rpy[..]].concat())
+}
+
+/// Reads every episode; prepares the images of every `stride`-th frame with `images_only`.
+fn read_episodes(
+    plan: &TrainPlan,
+    images_only: &Preprocessor,
+) -> Result<Vec<EpisodeRows>, TrainError> {
+    let mut episodes: BTreeMap<u64, EpisodeRows> = BTreeMap::new();
+    let bad = |reason: String| TrainError::Dataset {
+        path: plan.dataset.clone(),
+        reason,
+    };
+    read_frames::<TrainError>(&plan.dataset, |frame: Frame<'_>| {
+        let at = |what: &str| {
+            bad(format!(
+                "episode {} frame {}: {what}",
+                frame.episode_index, frame.frame_index
+            ))
+        };
+        let state = pose_rpy(
+            frame
+                .vector(STATE)
+                .ok_or_else(|| at("no observation.state"))?,
+        )
+        .map_err(|e| at(&e))?;
+        let action =
+            pose_rpy(frame.vector(ACTION).ok_or_else(|| at("no action"))?).map_err(|e| at(&e))?;
+        let episode = episodes.entry(frame.episode_index).or_default();
+        episode.task = frame.task.to_string();
+        let index = episode.states.len();
+        if index.is_multiple_of(plan.frame_stride) {
+            let image = |name: &str| -> Result<Option<Image>, TrainError> {
+                frame.image(name).map(to_image).transpose()
+            };
+            let observation = Observation {
+                tick: frame.frame_index,
+                robot_time_s: 0.0,
+                prompt: frame.task.to_string(),
+                state: state.clone(),
+                side_camera: image(SIDE)?,
+                wrist_camera: image(WRIST)?,
+                ultrasound: match plan.variant {
+                    Variant::Full => image(ULTRASOUND)?,
+                    Variant::NoUltrasound => None,
+                },
+                wrench: [0.0; 6],
+            };
+            if observation.side_camera.is_none() || observation.wrist_camera.is_none() {
+                return Err(at("a camera image is missing"));
+            }
+            episode
+                .observations
+                .push((index, images_only.images(&observation)?));
+        }
+        episode.states.push(state);
+        episode.actions.push(action);
+        Ok(())
+    })?;
+    if episodes.is_empty() {
+        return Err(bad("no episodes".into()));
+    }
+    Ok(episodes.into_values().collect())
+}
+
+/// The `q`-quantile of sorted values, linearly interpolated.
+fn quantile(sorted: &[f64], q: f64) -> f64 {
+    let at = q * (sorted.len() - 1) as f64;
+    let (lo, hi) = (at.floor() as usize, at.ceil() as usize);
+    sorted[lo] + (sorted[hi] - sorted[lo]) * (at - lo as f64)
+}
+
+/// Mean, standard deviation and 1 % / 99 % quantiles of each dimension of `rows`, the angles
+/// of [`ANGLE_DIMS`] first moved to within half a turn of their circular mean.
+fn stats_of(rows: &[&Vec<f64>], dim: usize) -> Stats {
+    let mut stats = Stats {
+        mean: vec![],
+        std: vec![],
+        q01: vec![],
+        q99: vec![],
+    };
+    for d in 0..dim {
+        let mut values: Vec<f64> = rows.iter().map(|r| r[d]).collect();
+        if ANGLE_DIMS.contains(&d) {
+            let (s, c) = values
+                .iter()
+                .fold((0.0, 0.0), |(s, c), a| (s + a.sin(), c + a.cos()));
+            let centre = s.atan2(c);
+            values.iter_mut().for_each(|a| *a = wrap_near(*a, centre));
+        }
+        let n = values.len() as f64;
+        let mean = values.iter().sum::<f64>() / n;
+        let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n;
+        values.sort_by(f64::total_cmp);
+        stats.mean.push(mean);
+        stats.std.push(var.sqrt());
+        stats.q01.push(quantile(&values, 0.01));
+        stats.q99.push(quantile(&values, 0.99));
+    }
+    stats
+}
+
+/// The dataset's normalisation statistics in openpi's `norm_stats.json` layout.
+fn norm_stats(episodes: &[EpisodeRows], config: &NetConfig) -> NormStats {
+    let states: Vec<&Vec<f64>> = episodes.iter().flat_map(|e| &e.states).collect();
+    let actions: Vec<&Vec<f64>> = episodes.iter().flat_map(|e| &e.actions).collect();
+    NormStats {
+        norm_stats: [
+            ("state".to_string(), stats_of(&states, config.state_dim)),
+            ("actions".to_string(), stats_of(&actions, config.action_dim)),
+        ]
+        .into_iter()
+        .collect(),
+    }
+}
+
+/// SHA-256 over every file of the dataset: the sorted `relative path\0file SHA-256\n` lines.
+pub fn dataset_sha256(root: &Path) -> Result<String, TrainError> {
+    fn walk(dir: &Path, root: &Path, out: &mut Vec<(String, String)>) -> Result<(), TrainError> {
+        for entry in std::fs::read_dir(dir).map_err(io(dir))? {
+            let path = entry.map_err(io(dir))?.path();
+            if path.is_dir() {
+                walk(&path, root, out)?;
+            } else {
+                let rel = path
+                    .strip_prefix(root)
+                    .unwrap_or(&path)
+                    .display()
+                    .to_string();
+                out.push((rel, crate::dataset::file_sha256(&path).map_err(io(&path))?));
+            }
+        }
+        Ok(())
+    }
+    let mut files = Vec::new();
+    walk(root, root, &mut files)?;
+    files.sort();
+    let mut hasher = Sha256::new();
+    for (rel, sha) in files {
+        hasher.update(format!("{rel}\0{sha}\n"));
+    }
+    Ok(format!("{:x}", hasher.finalize()))
+}
+
+/// Every training sample of the dataset, and the statistics they were normalised with.
+fn samples(
+    plan: &TrainPlan,
+    device: &Device,
+) -> Result<(Vec<TrainSample>, NormStats, usize), TrainError> {
+    let tokenizer = tiny_tokenizer_json();
+    let c = &plan.config;
+    let unit = NormStats::unit(c.state_dim, c.action_dim).to_json();
+    let images_only = Preprocessor::new(c, &unit, tokenizer.as_bytes(), device)?;
+    let episodes = read_episodes(plan, &images_only)?;
+    let stats = norm_stats(&episodes, c);
+    let preprocessor = Preprocessor::new(c, &stats.to_json(), tokenizer.as_bytes(), device)?;
+    let mut out = Vec::new();
+    for episode in &episodes {
+        for (frame, images) in &episode.observations {
+            let end = (frame + c.chunk_length).min(episode.actions.len());
+            out.push(TrainSample::new(
+                &preprocessor,
+                &episode.task,
+                &episode.states[*frame],
+                images.clone(),
+                &episode.actions[*frame..end],
+            )?);
+        }
+    }
+    Ok((out, stats, episodes.len()))
+}
+
+/// `training.json`: how a checkpoint was made.
+#[derive(serde::Serialize)]
+struct Provenance<'a> {
+    command: &'a str,
+    dataset: String,
+    dataset_sha256: &'a str,
+    seed: u64,
+    variant: Variant,
+    steps_taken: u64,
+    batch: usize,
+    frame_stride: usize,
+    samples: usize,
+    parameters: usize,
+}
+
+/// The loss log: one `step,loss,grad_norm,learning_rate` line per step.
+const LOSS_LOG: &str = "loss.csv";
+/// The loss curve drawn from it.
+const LOSS_PLOT: &str = "loss.png";
+
+fn read_loss_log(dir: &Path, keep_below: u64) -> Vec<(u64, f64, f64, f64)> {
+    let Ok(text) = std::fs::read_to_string(dir.join(LOSS_LOG)) else {
+        return Vec::new();
+    };
+    text.lines()
+        .skip(1)
+        .filter_map(|line| {
+            let mut f = line.split(',');
+            let step = f.next()?.parse().ok()?;
+            let loss = f.next()?.parse().ok()?;
+            let norm = f.next()?.parse().ok()?;
+            let lr = f.next()?.parse().ok()?;
+            (step < keep_below).then_some((step, loss, norm, lr))
+        })
+        .collect()
+}
+
+/// Steps the loss curve's running mean covers.
+const LOSS_MEAN_WINDOW: usize = 50;
+
+/// Each step's batch loss and the mean of the last [`LOSS_MEAN_WINDOW`] steps.
+fn loss_figure(log: &[(u64, f64, f64, f64)]) -> Figure {
+    let mean = log
+        .iter()
+        .enumerate()
+        .map(|(i, r)| {
+            let window = &log[i.saturating_sub(LOSS_MEAN_WINDOW - 1)..=i];
+            let m = window.iter().map(|w| w.1).sum::<f64>() / window.len() as f64;
+            (r.0 as f64, m)
+        })
+        .collect();
+    Figure {
+        title: "US-VLA flow-matching training loss".into(),
+        x: Axis::new("optimiser step", ""),
+        y: Axis::new("velocity MSE", "normalised"),
+        series: vec![
+            Series {
+                name: "batch loss".into(),
+                colour: PALETTE[0],
+                style: Style::Line,
+                points: log.iter().map(|r| (r.0 as f64, r.1)).collect(),
+            },
+            Series {
+                name: format!("mean of {LOSS_MEAN_WINDOW} steps"),
+                colour: PALETTE[1],
+                style: Style::Line,
+                points: mean,
+            },
+        ],
+        limits: vec![],
+    }
+}
+
+/// Writes the checkpoint, its provenance, the loss log and curve into `out` by way of a
+/// sibling directory renamed over it.
+fn write_checkpoint(
+    plan: &TrainPlan,
+    trainer: &Trainer,
+    stats: &NormStats,
+    provenance: &Provenance<'_>,
+    log: &[(u64, f64, f64, f64)],
+) -> Result<(), TrainError> {
+    let mut name = plan.out.file_name().unwrap_or_default().to_os_string();
+    name.push(".partial");
+    let partial = plan.out.with_file_name(name);
+    if partial.exists() {
+        std::fs::remove_dir_all(&partial).map_err(io(&partial))?;
+    }
+    trainer.save(&partial, &stats.to_json(), tiny_tokenizer_json().as_bytes())?;
+    let json =
+        serde_json::to_string_pretty(provenance).map_err(|e| TrainError::Plan(e.to_string()))?;
+    let path = partial.join("training.json");
+    std::fs::write(&path, json).map_err(io(&path))?;
+    let mut csv = String::from("step,loss,grad_norm,learning_rate\n");
+    for (step, loss, norm, lr) in log {
+        csv.push_str(&format!("{step},{loss},{norm},{lr}\n"));
+    }
+    let path = partial.join(LOSS_LOG);
+    std::fs::write(&path, csv).map_err(io(&path))?;
+    if log.len() >= 2 {
+        let path = partial.join(LOSS_PLOT);
+        loss_figure(log)
+            .write_png(&path, 960, 540)
+            .map_err(|e| TrainError::Plan(e.to_string()))?;
+    }
+    if plan.out.exists() {
+        std::fs::remove_dir_all(&plan.out).map_err(io(&plan.out))?;
+    }
+    std::fs::rename(&partial, &plan.out).map_err(io(&plan.out))
+}
+
+/// Runs the plan: reads the dataset, trains to `plan.steps` (from the checkpoint in `out`
+/// with `resume`), writes a checkpoint every `checkpoint_every` steps and at the end.
+pub fn train(
+    plan: &TrainPlan,
+    progress: &mut dyn FnMut(&TrainProgress),
+) -> Result<TrainReport, TrainError> {
+    if plan.batch == 0 || plan.frame_stride == 0 || plan.checkpoint_every == 0 || plan.workers == 0
+    {
+        return Err(TrainError::Plan(
+            "--batch, --frame-stride, --checkpoint-every and --workers must be at least 1".into(),
+        ));
+    }
+    let device = Device::Cpu;
+    let resuming = plan.resume && plan.out.join("trainer.json").exists();
+    if plan.out.exists() && !resuming {
+        return Err(TrainError::Plan(format!(
+            "{} exists and holds no training checkpoint to resume (pass --resume to go on \
+             from one, or choose a new --out)",
+            plan.out.display()
+        )));
+    }
+    let mut trainer = if resuming {
+        let t = Trainer::resume(&plan.out, &device, DType::F32)?;
+        if *t.config() != plan.config || t.settings().seed != plan.seed {
+            return Err(TrainError::Plan(format!(
+                "the checkpoint in {} was trained with another --config or --seed",
+                plan.out.display()
+            )));
+        }
+        t
+    } else {
+        let settings = RunSettings {
+            seed: plan.seed,
+            use_fusion: plan.variant == Variant::Full,
+            optimiser: AdamWConfig {
+                peak_lr: plan.peak_lr,
+                final_lr: plan.peak_lr / 10.0,
+                warmup_steps: (plan.schedule_steps / 20).clamp(1, 500),
+                decay_steps: plan.schedule_steps.max(2),
+                ..AdamWConfig::default()
+            },
+            workers: plan.workers,
+        };
+        Trainer::new(&plan.config, settings, &device, DType::F32)?
+    };
+    let dataset_sha256 = dataset_sha256(&plan.dataset)?;
+    let (samples, stats, episodes) = samples(plan, &device)?;
+    if samples.is_empty() {
+        return Err(TrainError::Plan(
+            "the dataset gives no training samples".into(),
+        ));
+    }
+    let parameters = trainer.store().parameter_count();
+    let mut log = read_loss_log(&plan.out, trainer.steps_taken());
+    let started = std::time::Instant::now();
+    let first_step = trainer.steps_taken();
+    let mut first_and_last = None::<(f64, f64)>;
+    let provenance = |trainer: &Trainer| Provenance {
+        command: &plan.command,
+        dataset: plan.dataset.display().to_string(),
+        dataset_sha256: &dataset_sha256,
+        seed: plan.seed,
+        variant: plan.variant,
+        steps_taken: trainer.steps_taken(),
+        batch: plan.batch,
+        frame_stride: plan.frame_stride,
+        samples: samples.len(),
+        parameters,
+    };
+    while trainer.steps_taken() < plan.steps {
+        let step = trainer.steps_taken();
+        let batch: Vec<TrainSample> = trainer
+            .batch_indices(step, plan.batch, samples.len())
+            .into_iter()
+            .map(|i| samples[i].clone())
+            .collect();
+        let figures = trainer.step(&batch)?;
+        log.push((
+            step,
+            figures.loss,
+            figures.update.grad_norm,
+            figures.update.learning_rate,
+        ));
+        first_and_last = Some((first_and_last.map_or(figures.loss, |f| f.0), figures.loss));
+        let done = trainer.steps_taken();
+        let samples_per_s =
+            ((done - first_step) as usize * plan.batch) as f64 / started.elapsed().as_secs_f64();
+        progress(&TrainProgress {
+            step: done,
+            steps: plan.steps,
+            figures,
+            samples_per_s,
+        });
+        if done.is_multiple_of(plan.checkpoint_every) || done == plan.steps {
+            write_checkpoint(plan, &trainer, &stats, &provenance(&trainer), &log)?;
+        }
+    }
+    let steps_run = trainer.steps_taken() - first_step;
+    Ok(TrainReport {
+        episodes,
+        samples: samples.len(),
+        parameters,
+        steps_run,
+        first_and_last_loss: first_and_last,
+        samples_per_s: (steps_run as usize * plan.batch) as f64
+            / started.elapsed().as_secs_f64().max(1e-9),
+        dataset_sha256,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantiles_interpolate_and_angles_are_centred_on_their_circular_mean() {
+        let sorted: Vec<f64> = (0..=100).map(f64::from).collect();
+        assert!((quantile(&sorted, 0.01) - 1.0).abs() < 1e-12);
+        assert!((quantile(&sorted, 0.99) - 99.0).abs() < 1e-12);
+        assert!((quantile(&[2.0, 4.0], 0.5) - 3.0).abs() < 1e-12);
+        // Rolls on both sides of +-pi: the quantiles stay within 0.1 rad of pi.
+        let rows: Vec<Vec<f64>> = (0..50)
+            .map(|i| {
+                let roll = if i % 2 == 0 { 3.1 } else { -3.1 };
+                vec![0.0, 0.0, 0.0, roll, 0.0, 0.0]
+            })
+            .collect();
+        let refs: Vec<&Vec<f64>> = rows.iter().collect();
+        let stats = stats_of(&refs, 6);
+        let pi = std::f64::consts::PI;
+        assert!((stats.q01[3] - 3.1).abs() < 1e-9, "{}", stats.q01[3]);
+        assert!(
+            (stats.q99[3] - (2.0 * pi - 3.1)).abs() < 1e-9,
+            "{}",
+            stats.q99[3]
+        );
+    }
+
+    #[test]
+    fn a_dataset_pose_becomes_position_then_roll_pitch_yaw() {
+        // A half turn about x: roll pi (or -pi), no pitch or yaw.
+        let pose = pose_rpy(&[0.1, 0.2, 0.3, std::f32::consts::PI, 0.0, 0.0]).unwrap();
+        assert_eq!(&pose[..3], &[0.1f32 as f64, 0.2f32 as f64, 0.3f32 as f64]);
+        assert!((pose[3].abs() - std::f64::consts::PI).abs() < 1e-6);
+        assert!(pose[4].abs() < 1e-6 && pose[5].abs() < 1e-6);
+        assert!(pose_rpy(&[0.0; 5]).is_err());
+    }
+}
