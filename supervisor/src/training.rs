@@ -116,6 +116,8 @@ pub struct TrainPlan {
     pub peak_lr: f64,
     /// Threads a batch's gradient is computed on (fixed for the run).
     pub workers: usize,
+    /// Largest random shift of the camera images, px.
+    pub shift_px: usize,
     /// The command line, written into the checkpoint's `training.json`.
     pub command: String,
 }
@@ -504,6 +506,7 @@ pub fn train(
                 ..AdamWConfig::default()
             },
             workers: plan.workers,
+            shift_px: plan.shift_px,
         };
         Trainer::new(&plan.config, settings, &device, DType::F32)?
     };

@@ -273,6 +273,7 @@ fn train_plan(dataset: &Path, out: PathBuf, steps: u64, resume: bool) -> TrainPl
         resume,
         peak_lr: 1e-3,
         workers: 2,
+        shift_px: 2,
         command: "system test".into(),
     }
 }

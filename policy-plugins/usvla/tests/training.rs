@@ -13,7 +13,8 @@ use usvla_net::nn::{Init, WEIGHT};
 use usvla_net::norm::NormStats;
 use usvla_net::tokenize::tiny_tokenizer_json;
 use usvla_net::train::{
-    AdamW, AdamWConfig, FlowDraw, ParamStore, RunSettings, TrainSample, Trainer, flow_matching_loss,
+    AdamW, AdamWConfig, FlowDraw, ParamStore, RunSettings, TrainSample, Trainer,
+    flow_matching_loss, shift_image,
 };
 use usvla_net::{InitOptions, NetConfig, UsvlaNet, UsvlaPolicy, init_checkpoint};
 
@@ -110,6 +111,7 @@ fn settings(seed: u64) -> RunSettings {
             ..AdamWConfig::default()
         },
         workers: 2,
+        shift_px: 2,
     }
 }
 
@@ -399,6 +401,27 @@ fn the_first_adamw_step_moves_each_parameter_by_the_learning_rate_against_its_gr
         // f32 weights: 1e-6 covers their rounding at magnitudes up to 2.
         assert!((got - want).abs() < 1e-6, "{got} vs {want}");
     }
+}
+
+#[test]
+fn a_shifted_image_moves_its_pixels_and_repeats_its_edges() {
+    // A 1-channel 3x4 image whose pixel (y, x) holds 10 y + x.
+    let v: Vec<f32> = (0..3)
+        .flat_map(|y| (0..4).map(move |x| (10 * y + x) as f32))
+        .collect();
+    let image = Tensor::from_vec(v, (1, 3, 4), &Device::Cpu).unwrap();
+    let shifted = shift_image(&image, 1, -2).unwrap();
+    let rows: Vec<Vec<f32>> = shifted.squeeze(0).unwrap().to_vec2().unwrap();
+    // Output (y, x) is input (y + 1, x - 2), clamped to the image.
+    for (y, row) in rows.iter().enumerate() {
+        for (x, &got) in row.iter().enumerate() {
+            let sy = (y as i64 + 1).clamp(0, 2);
+            let sx = (x as i64 - 2).clamp(0, 3);
+            assert_eq!(got, (10 * sy + sx) as f32, "({y}, {x})");
+        }
+    }
+    assert_eq!(values(&shift_image(&image, 0, 0).unwrap()), values(&image));
+    assert!(shift_image(&image, 4, 0).is_err());
 }
 
 #[test]

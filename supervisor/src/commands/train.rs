@@ -60,6 +60,9 @@ pub struct TrainArgs {
     /// numbers do not depend on the machine.
     #[arg(long, default_value_t = 2)]
     pub workers: usize,
+    /// Largest random shift of the camera images in pixels (augmentation; 0: none).
+    #[arg(long, default_value_t = 4)]
+    pub shift_px: usize,
     /// Go on from the checkpoint in --out (the same steps as an unbroken run).
     #[arg(long)]
     pub resume: bool,
@@ -115,6 +118,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<ExitCode> {
         resume: args.resume,
         peak_lr: args.lr,
         workers: args.workers,
+        shift_px: args.shift_px,
         command: std::env::args().collect::<Vec<_>>().join(" "),
     };
     let bar = super::progress_bar(args.steps as usize, "steps");

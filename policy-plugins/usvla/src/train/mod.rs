@@ -169,6 +169,25 @@ pub fn flow_matching_loss(
     Ok((total / batch.len() as f64)?)
 }
 
+/// `image` (`[channels, H, W]`) moved by `dy` rows and `dx` columns: the output pixel
+/// `(y, x)` is the input's `(y + dy, x + dx)`, with the nearest edge pixel where that falls
+/// outside. `|dy|` and `|dx|` must not exceed the image's height and width.
+pub fn shift_image(image: &Tensor, dy: i64, dx: i64) -> Result<Tensor, NetError> {
+    let (_, h, w) = image.dims3()?;
+    let pad = dy.unsigned_abs().max(dx.unsigned_abs()) as usize;
+    if pad > h || pad > w {
+        return Err(NetError::Input(format!(
+            "a shift of ({dy}, {dx}) px is larger than the {h}x{w} image"
+        )));
+    }
+    let padded = image
+        .pad_with_same(1, pad, pad)?
+        .pad_with_same(2, pad, pad)?;
+    let top = (pad as i64 + dy) as usize;
+    let left = (pad as i64 + dx) as usize;
+    Ok(padded.narrow(1, top, h)?.narrow(2, left, w)?.contiguous()?)
+}
+
 /// Settings of a training run that its checkpoints carry.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -184,6 +203,12 @@ pub struct RunSettings {
     /// run's numbers do not depend on the core count.
     #[serde(default = "default_workers")]
     pub workers: usize,
+    /// Largest random shift of the camera images, in pixels, each axis (DrQ's augmentation:
+    /// edge-replicated padding, then a crop at a random offset). 0 trains on the images as
+    /// recorded. The ultrasound image is never shifted: where the anatomy sits in it is what
+    /// the policy must read.
+    #[serde(default)]
+    pub shift_px: usize,
 }
 
 fn default_workers() -> usize {
@@ -290,6 +315,25 @@ impl Trainer {
             .iter()
             .map(|_| FlowDraw::sample(&mut rng, &self.config, net.device(), net.dtype()))
             .collect::<Result<Vec<_>, _>>()?;
+        let shifted;
+        let batch = if self.settings.shift_px == 0 {
+            batch
+        } else {
+            let max = self.settings.shift_px as i64;
+            shifted = batch
+                .iter()
+                .map(|sample| {
+                    let mut sample = sample.clone();
+                    for image in &mut sample.inputs.images {
+                        let dy = rng.random_range(-max..=max);
+                        let dx = rng.random_range(-max..=max);
+                        *image = shift_image(image, dy, dx)?;
+                    }
+                    Ok(sample)
+                })
+                .collect::<Result<Vec<_>, NetError>>()?;
+            &shifted[..]
+        };
         let part = batch.len().div_ceil(self.settings.workers.max(1));
         let fusion = self.settings.use_fusion;
         let share = |b: &[TrainSample]| b.len() as f64 / batch.len() as f64;
