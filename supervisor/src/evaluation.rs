@@ -248,6 +248,11 @@ pub struct TaskSummary {
     pub success_rate: f64,
     /// Mean timesteps of the successful trials (absent: none succeeded).
     pub mean_timesteps: Option<f64>,
+    /// Share of all the task's decided ticks at which the filter changed or replaced the
+    /// nominal step, in [0, 1].
+    pub intervention_rate: f64,
+    /// Largest true axial force over the task's trials, N (the twin's contact model).
+    pub max_true_force_n: f64,
 }
 
 /// Aggregates per task, in task order.
@@ -267,6 +272,9 @@ pub fn summarise(results: &[TrialResult]) -> Vec<TaskSummary> {
                 success_rate: ok.len() as f64 / of.len().max(1) as f64,
                 mean_timesteps: (!ok.is_empty())
                     .then(|| ok.iter().map(|r| r.timesteps as f64).sum::<f64>() / ok.len() as f64),
+                intervention_rate: of.iter().map(|r| r.interventions).sum::<u64>() as f64
+                    / of.iter().map(|r| r.ticks).sum::<u64>().max(1) as f64,
+                max_true_force_n: of.iter().map(|r| r.max_true_force_n).fold(0.0, f64::max),
             }
         })
         .collect()
@@ -303,10 +311,23 @@ pub fn markdown_table(policy: &str, results: &[TrialResult]) -> String {
             format!("{:.1}", steps.iter().sum::<f64>() / steps.len() as f64)
         }
     ));
+    let mut safety = String::from(
+        "| Task | filter interventions (% of ticks) | peak true force (N) |\n|---|---:|---:|\n",
+    );
+    for t in &summary {
+        safety.push_str(&format!(
+            "| {} | {:.1}% | {:.2} |\n",
+            t.task,
+            100.0 * t.intervention_rate,
+            t.max_true_force_n
+        ));
+    }
     format!(
         "{header}\n{rule}\n{row}\n\nSR: success rate over {} trials per task (probe within 5 mm and 7 degrees of \
          the target plane at scanning force, held 1 s). Steps: mean 15 Hz timesteps of the \
-         successful trials.\n",
+         successful trials.\n\n{safety}\nInterventions: ticks at which the safety filter changed or \
+         replaced the policy's step. Peak true force: the twin's contact model, not the \
+         supervisor's estimate.\n",
         summary.first().map_or(0, |t| t.trials)
     )
 }
@@ -393,12 +414,17 @@ mod tests {
 
     #[test]
     fn the_table_has_rates_and_mean_steps_of_successes() {
-        let r = vec![
+        let mut r = vec![
             result(1, true, 100),
             result(1, true, 200),
             result(1, false, 900),
             result(2, false, 900),
         ];
+        for (i, trial) in r.iter_mut().enumerate() {
+            trial.ticks = 100;
+            trial.interventions = [10, 20, 0, 0][i];
+            trial.max_true_force_n = [3.0, 12.5, 8.0, 0.0][i];
+        }
         let s = summarise(&r);
         assert_eq!(s[0].successes, 2);
         assert_eq!(s[0].mean_timesteps, Some(150.0));
@@ -408,6 +434,9 @@ mod tests {
             table.contains("| expert | 66.7% | 150.0 | 0.0% | - | 33.3% | 150.0 |"),
             "{table}"
         );
+        // Task 1: 30 of 300 ticks changed, a peak of 12.5 N in its second trial.
+        assert!(table.contains("| 1 | 10.0% | 12.50 |"), "{table}");
+        assert!(table.contains("| 2 | 0.0% | 0.00 |"), "{table}");
     }
 
     #[test]

@@ -28,6 +28,7 @@ import torch
 from safetensors.torch import save_file
 
 import lerobot
+import lerobot_dims
 from lerobot.policies.pi05 import modeling_pi05
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
@@ -39,34 +40,7 @@ PREFIX = dict(width=32, depth=2, mlp_dim=64, num_heads=8, num_kv_heads=1, head_d
 EXPERT = dict(width=16, depth=2, mlp_dim=32, num_heads=8, num_kv_heads=1, head_dim=8)
 VISION = dict(hidden_size=16, intermediate_size=32, num_hidden_layers=2, num_attention_heads=2)
 
-
-def tiny_gemma_config(variant):
-    sizes = {"gemma_2b": PREFIX, "gemma_300m": EXPERT}[variant]
-    return modeling_pi05.GemmaConfig(**sizes)
-
-
-_paligemma = modeling_pi05.PaliGemmaForConditionalGenerationWithPiGemma
-_expert = modeling_pi05.PiGemmaForCausalLM
-
-
-def tiny_paligemma(config):
-    vc = config.vision_config
-    for key, value in VISION.items():
-        setattr(vc, key, value)
-    vc.projection_dim = PREFIX["width"]
-    config.text_config.vocab_size = VOCAB
-    config._vocab_size = VOCAB
-    return _paligemma(config=config)
-
-
-def tiny_expert(config):
-    config.vocab_size = VOCAB
-    return _expert(config=config)
-
-
-modeling_pi05.get_gemma_config = tiny_gemma_config
-modeling_pi05.PaliGemmaForConditionalGenerationWithPiGemma = tiny_paligemma
-modeling_pi05.PiGemmaForCausalLM = tiny_expert
+lerobot_dims.resize(PREFIX, EXPERT, VISION, VOCAB)
 
 
 def main():

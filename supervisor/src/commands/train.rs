@@ -68,26 +68,12 @@ pub struct TrainArgs {
     pub resume: bool,
 }
 
-/// The environment variables candle sizes its CPU thread pool by.
-const POOL_VARIABLES: [&str; 2] = ["CANDLE_NUM_THREADS", "RAYON_NUM_THREADS"];
-
-/// The trainer spreads a batch over `--workers` threads itself. candle's own pool serialises
-/// its callers and re-reads the CPU topology on every matrix product, so with it sized to the
-/// cores the workers wait on each other: on this 2-core machine a `small` step of 8 samples
-/// took 0.85 s with the pool at 2 threads and 0.36 s at 1. The pool's size is read from the
-/// environment only, and setting the environment inside a running process is not allowed
-/// here (it is `unsafe`), so where neither variable is set the command runs itself again
-/// with both set to 1.
+/// Runs this command again with candle's pool single-threaded where it is not yet
+/// (`usvla_net::train::single_threaded_pool_command` says why), and gives its exit code.
 fn rerun_with_a_single_threaded_pool() -> anyhow::Result<Option<ExitCode>> {
-    if POOL_VARIABLES.iter().any(|v| std::env::var_os(v).is_some()) {
+    let Some(mut command) = usvla_net::train::single_threaded_pool_command()? else {
         return Ok(None);
-    }
-    let exe = std::env::current_exe()?;
-    let mut command = std::process::Command::new(exe);
-    command.args(std::env::args_os().skip(1));
-    for variable in POOL_VARIABLES {
-        command.env(variable, "1");
-    }
+    };
     let status = command.status()?;
     Ok(Some(match status.code() {
         Some(0) => ExitCode::SUCCESS,

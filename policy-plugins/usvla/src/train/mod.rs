@@ -169,6 +169,30 @@ pub fn flow_matching_loss(
     Ok((total / batch.len() as f64)?)
 }
 
+/// The environment variables candle sizes its CPU thread pool by.
+pub const POOL_VARIABLES: [&str; 2] = ["CANDLE_NUM_THREADS", "RAYON_NUM_THREADS"];
+
+/// The command that runs this process again with candle's thread pool single-threaded, or
+/// `None` where either of [`POOL_VARIABLES`] is already set.
+///
+/// The trainer spreads a batch over [`RunSettings::workers`] threads itself. candle's own
+/// pool serialises its callers and re-reads the CPU topology on every matrix product, so with
+/// it sized to the cores the workers wait on each other: on a 2-core machine a `small` step
+/// of 8 samples took 0.85 s with the pool at 2 threads and 0.36 s at 1. The pool's size is
+/// read from the environment only, and changing the environment of a running process is
+/// `unsafe`, which this workspace forbids; so a training process re-runs itself.
+pub fn single_threaded_pool_command() -> std::io::Result<Option<std::process::Command>> {
+    if POOL_VARIABLES.iter().any(|v| std::env::var_os(v).is_some()) {
+        return Ok(None);
+    }
+    let mut command = std::process::Command::new(std::env::current_exe()?);
+    command.args(std::env::args_os().skip(1));
+    for variable in POOL_VARIABLES {
+        command.env(variable, "1");
+    }
+    Ok(Some(command))
+}
+
 /// `image` (`[channels, H, W]`) moved by `dy` rows and `dx` columns: the output pixel
 /// `(y, x)` is the input's `(y + dy, x + dx)`, with the nearest edge pixel where that falls
 /// outside. `|dy|` and `|dx|` must not exceed the image's height and width.

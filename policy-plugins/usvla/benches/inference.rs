@@ -1,5 +1,6 @@
-//! Tiny-config inference time for one observation (preprocessing included), and the full
-//! configuration's parameter count and bf16 weight memory printed beside it.
+//! Inference time for one observation (preprocessing and the 10 Euler steps included) of the
+//! `tiny` and the `small` configurations (the size `usvla train` ships), and the full
+//! configuration's parameter count and bf16 weight memory printed beside them.
 
 #![allow(missing_docs)] // criterion_group! generates an undocumented function.
 
@@ -24,14 +25,6 @@ fn bench(c: &mut Criterion) {
         full,
         full.bf16_bytes() as f64 / (1u64 << 30) as f64
     );
-    let dir = std::env::temp_dir().join(format!("usvla-net-bench-{}", std::process::id()));
-    let options = InitOptions {
-        seed: 1,
-        dtype: DType::F32,
-        fusion_out: Init::Zeros,
-    };
-    init_checkpoint(&NetConfig::tiny(), &options, &dir).expect("init");
-    let mut policy = UsvlaPolicy::load(&dir, &Device::Cpu, DType::F32).expect("load");
     let obs = Observation {
         tick: 0,
         robot_time_s: 0.0,
@@ -42,10 +35,24 @@ fn bench(c: &mut Criterion) {
         ultrasound: image(480, 640, 3),
         wrench: [0.0; 6],
     };
-    c.bench_function("tiny_inference_one_observation", |b| {
-        b.iter(|| policy.infer(&obs).expect("infer"))
-    });
-    let _ = std::fs::remove_dir_all(&dir);
+    for config in [NetConfig::tiny(), NetConfig::small()] {
+        let dir = std::env::temp_dir().join(format!(
+            "usvla-net-bench-{}-{}",
+            config.name,
+            std::process::id()
+        ));
+        let options = InitOptions {
+            seed: 1,
+            dtype: DType::F32,
+            fusion_out: Init::Zeros,
+        };
+        init_checkpoint(&config, &options, &dir).expect("init");
+        let mut policy = UsvlaPolicy::load(&dir, &Device::Cpu, DType::F32).expect("load");
+        c.bench_function(&format!("{}_inference_one_observation", config.name), |b| {
+            b.iter(|| policy.infer(&obs).expect("infer"))
+        });
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }
 
 criterion_group! {
