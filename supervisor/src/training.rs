@@ -368,6 +368,8 @@ struct Provenance<'a> {
     parameters: usize,
 }
 
+/// How the checkpoint was made.
+pub const PROVENANCE_FILE: &str = "training.json";
 /// The loss log: one `step,loss,grad_norm,learning_rate` line per step.
 const LOSS_LOG: &str = "loss.csv";
 /// The loss curve drawn from it.
@@ -441,23 +443,26 @@ fn write_checkpoint(
     if partial.exists() {
         std::fs::remove_dir_all(&partial).map_err(io(&partial))?;
     }
-    trainer.save(&partial, &stats.to_json(), tiny_tokenizer_json().as_bytes())?;
     let json =
-        serde_json::to_string_pretty(provenance).map_err(|e| TrainError::Plan(e.to_string()))?;
-    let path = partial.join("training.json");
-    std::fs::write(&path, json).map_err(io(&path))?;
+        serde_json::to_vec_pretty(provenance).map_err(|e| TrainError::Plan(e.to_string()))?;
     let mut csv = String::from("step,loss,grad_norm,learning_rate\n");
     for (step, loss, norm, lr) in log {
         csv.push_str(&format!("{step},{loss},{norm},{lr}\n"));
     }
-    let path = partial.join(LOSS_LOG);
-    std::fs::write(&path, csv).map_err(io(&path))?;
+    let mut extra = vec![(PROVENANCE_FILE, json), (LOSS_LOG, csv.into_bytes())];
     if log.len() >= 2 {
-        let path = partial.join(LOSS_PLOT);
-        loss_figure(log)
-            .write_png(&path, 960, 540)
+        let png = loss_figure(log)
+            .to_canvas(960, 540)
+            .to_png()
             .map_err(|e| TrainError::Plan(e.to_string()))?;
+        extra.push((LOSS_PLOT, png));
     }
+    trainer.save(
+        &partial,
+        &stats.to_json(),
+        tiny_tokenizer_json().as_bytes(),
+        &extra,
+    )?;
     if plan.out.exists() {
         std::fs::remove_dir_all(&plan.out).map_err(io(&plan.out))?;
     }

@@ -332,6 +332,44 @@ pub fn write_with_manifest(dir: &Path, files: &[(&str, Vec<u8>)]) -> Result<Mani
     Ok(manifest)
 }
 
+/// Copies the checkpoint in `src` to a new directory `dst` without the files named in
+/// `leave_out` (a training checkpoint's optimiser state, for shipping), every file checked
+/// against `src`'s manifest first and `dst` given its own. Refuses an existing `dst` and any
+/// attempt to leave out a file inference needs.
+pub fn export(src: &Path, dst: &Path, leave_out: &[&str]) -> Result<Manifest, NetError> {
+    if let Some(needed) = leave_out
+        .iter()
+        .find(|n| [CONFIG_FILE, WEIGHTS_FILE, NORM_STATS_FILE, TOKENIZER_FILE].contains(n))
+    {
+        return Err(NetError::Checkpoint(format!(
+            "{needed} cannot be left out: inference needs it"
+        )));
+    }
+    if dst.exists() {
+        return Err(NetError::Checkpoint(format!(
+            "{} exists; export into a new directory",
+            dst.display()
+        )));
+    }
+    let manifest_bytes = read(src, MANIFEST_FILE)?;
+    let manifest = Manifest::from_json(&String::from_utf8_lossy(&manifest_bytes))?;
+    let mut files = Vec::new();
+    for (name, expected) in &manifest.files {
+        if leave_out.contains(&name.as_str()) {
+            continue;
+        }
+        let bytes = read(src, name)?;
+        if !sha256_hex(&bytes).eq_ignore_ascii_case(expected) {
+            return Err(NetError::Checkpoint(format!(
+                "{name}: SHA-256 does not match the manifest of {}",
+                src.display()
+            )));
+        }
+        files.push((name.as_str(), bytes));
+    }
+    write_with_manifest(dst, &files)
+}
+
 /// Serialises tensors to safetensors bytes in `dtype` (f32 or bf16).
 pub fn safetensors_bytes(
     tensors: &BTreeMap<String, Tensor>,

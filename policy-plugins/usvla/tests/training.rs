@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use candle_core::{DType, Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use usvla_net::checkpoint::{CheckpointFiles, safetensors_bytes};
+use usvla_net::checkpoint::{CheckpointFiles, export, safetensors_bytes};
 use usvla_net::model::NetInputs;
 use usvla_net::nn::{Init, WEIGHT};
 use usvla_net::norm::NormStats;
@@ -239,7 +239,7 @@ fn an_update_reaches_the_forward_pass_and_the_saved_checkpoint_loads_to_the_same
     let dir = temp_dir("reload");
     let stats = NormStats::unit(c.state_dim, c.action_dim).to_json();
     trainer
-        .save(&dir, &stats, tiny_tokenizer_json().as_bytes())
+        .save(&dir, &stats, tiny_tokenizer_json().as_bytes(), &[])
         .unwrap();
     let policy = UsvlaPolicy::load(&dir, &Device::Cpu, DType::F32).unwrap();
     assert_eq!(observe(policy.net(), &batch[0]), after);
@@ -261,7 +261,14 @@ fn a_resumed_run_takes_the_steps_of_an_unbroken_one() {
     let dir = temp_dir("resume");
     let stats = NormStats::unit(c.state_dim, c.action_dim).to_json();
     let tokenizer = tiny_tokenizer_json();
-    broken.save(&dir, &stats, tokenizer.as_bytes()).unwrap();
+    broken
+        .save(
+            &dir,
+            &stats,
+            tokenizer.as_bytes(),
+            &[("notes.txt", b"kept".to_vec())],
+        )
+        .unwrap();
     let mut resumed = Trainer::resume(&dir, &Device::Cpu, DType::F32).unwrap();
     assert_eq!(resumed.steps_taken(), 2);
     let last = resumed.step(&batch).unwrap();
@@ -290,6 +297,25 @@ fn a_resumed_run_takes_the_steps_of_an_unbroken_one() {
     assert!(err.contains("trainer.json is missing"), "{err}");
     let files = CheckpointFiles::read(&dir).unwrap();
     assert!(files.extra.contains_key("optimizer.safetensors"));
+    assert_eq!(files.extra["notes.txt"], b"kept");
+
+    // Exported for shipping: no optimiser state, the rest verified, and still a policy.
+    let shipped = temp_dir("shipped");
+    export(&dir, &shipped, &["optimizer.safetensors", "trainer.json"]).unwrap();
+    assert!(!shipped.join("optimizer.safetensors").exists());
+    assert!(shipped.join("notes.txt").is_file());
+    let net = UsvlaPolicy::load(&shipped, &Device::Cpu, DType::F32).unwrap();
+    assert_eq!(
+        observe(net.net(), &batch[0]),
+        observe(&broken.network().unwrap(), &batch[0])
+    );
+    assert!(Trainer::resume(&shipped, &Device::Cpu, DType::F32).is_err());
+    assert!(
+        export(&dir, &shipped, &[]).is_err(),
+        "an existing directory is refused"
+    );
+    assert!(export(&dir, &temp_dir("x"), &["model.safetensors"]).is_err());
+    let _ = std::fs::remove_dir_all(&shipped);
     let _ = std::fs::remove_dir_all(&dir);
     let _ = std::fs::remove_dir_all(&plain);
 }

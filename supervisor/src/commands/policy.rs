@@ -86,6 +86,8 @@ enum PolicyCommand {
     Init(super::usvla_net::InitArgs),
     /// Run one inference from a saved observation (JSON) and print the actions as JSON.
     Infer(super::usvla_net::InferArgs),
+    /// Copy a `usvla train` checkpoint without its optimiser state, for shipping.
+    Export(super::usvla_net::ExportArgs),
 }
 
 /// Wire type of served actions.
@@ -143,6 +145,7 @@ pub fn run(args: PolicyArgs) -> Result<()> {
         }
         PolicyCommand::Init(args) => super::usvla_net::init(args),
         PolicyCommand::Infer(args) => super::usvla_net::infer(args),
+        PolicyCommand::Export(args) => super::usvla_net::export(&args),
     }
 }
 

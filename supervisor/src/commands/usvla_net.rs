@@ -72,6 +72,47 @@ pub struct InferArgs {
     noise: Option<PathBuf>,
 }
 
+/// Arguments of `usvla policy export`.
+#[derive(Args, Debug)]
+pub struct ExportArgs {
+    /// A `usvla train --out` checkpoint.
+    #[arg(long)]
+    from: PathBuf,
+    /// The new directory: weights, config, statistics, tokenizer, provenance and loss curve
+    /// under a fresh manifest.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+/// Runs `usvla policy export`: everything but the optimiser's moments and the trainer's
+/// state, each file checked against the source's manifest.
+pub fn export(args: &ExportArgs) -> Result<()> {
+    let manifest = usvla_net::checkpoint::export(
+        &args.from,
+        &args.out,
+        &[
+            usvla_net::train::OPTIMISER_FILE,
+            usvla_net::train::TRAINER_FILE,
+        ],
+    )
+    .map_err(|e| anyhow!("{e}"))?;
+    let bytes: u64 = manifest
+        .files
+        .keys()
+        .filter_map(|name| std::fs::metadata(args.out.join(name)).ok())
+        .map(|m| m.len())
+        .sum();
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&json!({
+            "out": args.out.display().to_string(),
+            "files": manifest.files,
+            "bytes": bytes,
+        }))?
+    );
+    Ok(())
+}
+
 /// Loads `usvla:DIR` (the part after `usvla:`) on the default device in f32.
 pub fn load_policy(dir: &str) -> Result<Box<dyn Policy>> {
     Ok(Box::new(load(Path::new(dir))?))

@@ -421,8 +421,15 @@ impl Trainer {
 
     /// Writes a checkpoint directory that [`crate::UsvlaPolicy::load`] reads (f32 weights,
     /// `norm_stats` and `tokenizer` as given) and from which [`Trainer::resume`] goes on
-    /// (optimiser moments and trainer state), all under one manifest.
-    pub fn save(&self, dir: &Path, norm_stats: &str, tokenizer: &[u8]) -> Result<(), NetError> {
+    /// (optimiser moments and trainer state), with the caller's `extra` files (provenance,
+    /// loss log), all under one manifest.
+    pub fn save(
+        &self,
+        dir: &Path,
+        norm_stats: &str,
+        tokenizer: &[u8],
+        extra: &[(&str, Vec<u8>)],
+    ) -> Result<(), NetError> {
         let state = TrainerState {
             format: TRAINER_FORMAT.into(),
             steps_taken: self.steps_taken(),
@@ -430,17 +437,16 @@ impl Trainer {
         };
         let state = serde_json::to_string_pretty(&state)
             .map_err(|e| NetError::Checkpoint(format!("{TRAINER_FILE}: {e}")))?;
-        write_with_manifest(
-            dir,
-            &[
-                (CONFIG_FILE, self.config.to_json().into_bytes()),
-                (WEIGHTS_FILE, self.store.to_safetensors(DType::F32)?),
-                (NORM_STATS_FILE, norm_stats.as_bytes().to_vec()),
-                (TOKENIZER_FILE, tokenizer.to_vec()),
-                (OPTIMISER_FILE, self.optimiser.moments_safetensors()?),
-                (TRAINER_FILE, state.into_bytes()),
-            ],
-        )?;
+        let mut files = vec![
+            (CONFIG_FILE, self.config.to_json().into_bytes()),
+            (WEIGHTS_FILE, self.store.to_safetensors(DType::F32)?),
+            (NORM_STATS_FILE, norm_stats.as_bytes().to_vec()),
+            (TOKENIZER_FILE, tokenizer.to_vec()),
+            (OPTIMISER_FILE, self.optimiser.moments_safetensors()?),
+            (TRAINER_FILE, state.into_bytes()),
+        ];
+        files.extend(extra.iter().cloned());
+        write_with_manifest(dir, &files)?;
         Ok(())
     }
 
