@@ -568,6 +568,11 @@ pub fn train(
         }
     }
     let steps_run = trainer.steps_taken() - first_step;
+    if steps_run == 0 {
+        // A resumed run with nothing left to do rewrites its checkpoint, so that its
+        // provenance, loss log and curve are those this build writes.
+        write_checkpoint(plan, &trainer, &stats, &provenance(&trainer), &log)?;
+    }
     Ok(TrainReport {
         episodes,
         samples: samples.len(),
