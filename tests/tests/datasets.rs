@@ -1,7 +1,9 @@
 //! Demonstrations as LeRobot datasets: `usvla record`'s path (expert sessions through the full
 //! stack, images logged every scan tick, exported episode by episode) and `usvla audit export
 //! --lerobot` on the logs it kept. Each episode asserts what it names: the expert reached the
-//! view, and the dataset holds one frame per scan tick of the session's own log.
+//! view, and the dataset holds one frame per scan tick of the session's own log. A recorded
+//! dataset also trains the network (`usvla train`'s engine) into a checkpoint that loads as a
+//! policy, and a resumed run is the unbroken one.
 
 use policy_api::{Image, Observation, Policy};
 use std::path::{Path, PathBuf};
