@@ -44,6 +44,7 @@ pub use spec::{
     DatasetSpec, DatasetSummary, EpisodeSummary, FeatureKind, FeatureSpec, RgbImage, Value,
     WriterOptions,
 };
+pub use stats::{Summary, summarize};
 pub use writer::DatasetWriter;
 
 /// The LeRobot dataset format version written and accepted (`codebase_version`).

@@ -35,15 +35,31 @@ pub(crate) const STAT_KEYS: [&str; 10] = [
     "min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99",
 ];
 
-/// Summary of one scalar series.
+/// Summary of one scalar series, as lerobot's `get_feature_stats` computes it.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) struct Summary {
+pub struct Summary {
+    /// Smallest value.
     pub min: f64,
+    /// Largest value.
     pub max: f64,
+    /// Mean.
     pub mean: f64,
+    /// Population standard deviation.
     pub std: f64,
-    /// In the order of [`QUANTILES`].
+    /// The 1, 10, 50, 90 and 99 % quantiles (numpy's linear interpolation).
     pub quantiles: [f64; 5],
+}
+
+impl Summary {
+    /// The 1 % quantile.
+    pub fn q01(&self) -> f64 {
+        self.quantiles[0]
+    }
+
+    /// The 99 % quantile.
+    pub fn q99(&self) -> f64 {
+        self.quantiles[4]
+    }
 }
 
 /// numpy's `_lerp(a, b, t)`.
@@ -67,7 +83,7 @@ fn quantile_by(n: u64, q: f64, nth: impl Fn(u64) -> f64) -> f64 {
 }
 
 /// Summarises `values`, sorting them in place. `None` when empty.
-pub(crate) fn summarize(values: &mut [f64]) -> Option<Summary> {
+pub fn summarize(values: &mut [f64]) -> Option<Summary> {
     let n = values.len();
     if n == 0 {
         return None;

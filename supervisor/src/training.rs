@@ -14,7 +14,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use lerobot_dataset::{DatasetError, Frame, RgbImage, read_frames};
+use lerobot_dataset::{DatasetError, Frame, RgbImage, read_frames, summarize};
 use policy_api::rotation::convert;
 use policy_api::{Image, Observation, RotationConvention};
 use sha2::{Digest, Sha256};
@@ -246,15 +246,9 @@ fn read_episodes(
     Ok(episodes.into_values().collect())
 }
 
-/// The `q`-quantile of sorted values, linearly interpolated.
-fn quantile(sorted: &[f64], q: f64) -> f64 {
-    let at = q * (sorted.len() - 1) as f64;
-    let (lo, hi) = (at.floor() as usize, at.ceil() as usize);
-    sorted[lo] + (sorted[hi] - sorted[lo]) * (at - lo as f64)
-}
-
-/// Mean, standard deviation and 1 % / 99 % quantiles of each dimension of `rows`, the angles
-/// of [`ANGLE_DIMS`] first moved to within half a turn of their circular mean.
+/// Mean, standard deviation and 1 % / 99 % quantiles of each dimension of `rows` (as the
+/// dataset's own `stats.json` computes them), the angles of [`ANGLE_DIMS`] first moved to
+/// within half a turn of their circular mean.
 fn stats_of(rows: &[&Vec<f64>], dim: usize) -> Stats {
     let mut stats = Stats {
         mean: vec![],
@@ -271,14 +265,13 @@ fn stats_of(rows: &[&Vec<f64>], dim: usize) -> Stats {
             let centre = s.atan2(c);
             values.iter_mut().for_each(|a| *a = wrap_near(*a, centre));
         }
-        let n = values.len() as f64;
-        let mean = values.iter().sum::<f64>() / n;
-        let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n;
-        values.sort_by(f64::total_cmp);
-        stats.mean.push(mean);
-        stats.std.push(var.sqrt());
-        stats.q01.push(quantile(&values, 0.01));
-        stats.q99.push(quantile(&values, 0.99));
+        let Some(summary) = summarize(&mut values) else {
+            continue;
+        };
+        stats.mean.push(summary.mean);
+        stats.std.push(summary.std);
+        stats.q01.push(summary.q01());
+        stats.q99.push(summary.q99());
     }
     stats
 }
@@ -591,10 +584,12 @@ mod tests {
 
     #[test]
     fn quantiles_interpolate_and_angles_are_centred_on_their_circular_mean() {
-        let sorted: Vec<f64> = (0..=100).map(f64::from).collect();
-        assert!((quantile(&sorted, 0.01) - 1.0).abs() < 1e-12);
-        assert!((quantile(&sorted, 0.99) - 99.0).abs() < 1e-12);
-        assert!((quantile(&[2.0, 4.0], 0.5) - 3.0).abs() < 1e-12);
+        // Positions 0..=100: the quantiles interpolate to 1 and 99.
+        let linear: Vec<Vec<f64>> = (0..=100).map(|i| vec![f64::from(i)]).collect();
+        let refs: Vec<&Vec<f64>> = linear.iter().collect();
+        let stats = stats_of(&refs, 1);
+        assert!((stats.q01[0] - 1.0).abs() < 1e-12 && (stats.q99[0] - 99.0).abs() < 1e-12);
+        assert!((stats.mean[0] - 50.0).abs() < 1e-12);
         // Rolls on both sides of +-pi: the quantiles stay within 0.1 rad of pi.
         let rows: Vec<Vec<f64>> = (0..50)
             .map(|i| {

@@ -311,6 +311,21 @@ pub(super) fn spawn_cycle(
         })
 }
 
+/// Ends the cycle on a failed connection: a `Connection` fault tripped under `core`'s lock,
+/// the waiters woken, the client shut down and handed back for a re-arm.
+fn connection_lost(
+    inner: &Inner,
+    mut core: MutexGuard<'_, Core>,
+    client: RtdeClient,
+    reason: String,
+) -> RtdeClient {
+    core.trip(Fault::Connection(reason));
+    inner.changed.notify_all();
+    drop(core);
+    client.shutdown();
+    client
+}
+
 /// The 500 Hz cycle until the driver stops or the connection fails; returns the client (shut
 /// down) so that a re-arm can reconnect it.
 fn cycle_loop(
@@ -342,14 +357,7 @@ fn cycle_loop(
                 inner.changed.notify_all();
                 continue;
             }
-            Err(e) => {
-                let mut core = inner.core();
-                core.trip(Fault::Connection(e.to_string()));
-                inner.changed.notify_all();
-                drop(core);
-                client.shutdown();
-                return client;
-            }
+            Err(e) => return connection_lost(inner, inner.core(), client, e.to_string()),
         };
         let parsed = if recipe_id == outputs.id {
             RobotState::parse(&raw)
@@ -361,14 +369,7 @@ fn cycle_loop(
                 received_mono_ns: mono_ns_at(t_recv),
                 ..s
             },
-            Err(e) => {
-                let mut core = inner.core();
-                core.trip(Fault::Connection(e.to_string()));
-                inner.changed.notify_all();
-                drop(core);
-                client.shutdown();
-                return client;
-            }
+            Err(e) => return connection_lost(inner, inner.core(), client, e.to_string()),
         };
         let (mode, q, heartbeat) = {
             let mut core = inner.core();
@@ -422,11 +423,7 @@ fn cycle_loop(
         let latency_ns = u32::try_from(t_recv.elapsed().as_nanos()).unwrap_or(u32::MAX);
         let mut core = inner.core();
         if let Err(e) = sent {
-            core.trip(Fault::Connection(e.to_string()));
-            inner.changed.notify_all();
-            drop(core);
-            client.shutdown();
-            return client;
+            return connection_lost(inner, core, client, e.to_string());
         }
         core.cycles += 1;
         if core.latencies_ns.len() < LATENCY_SAMPLES {

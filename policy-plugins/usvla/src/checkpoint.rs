@@ -111,6 +111,11 @@ impl Loader {
         })
     }
 
+    /// Every tensor of the file by name (the `model.` prefix removed), in the file's dtype.
+    pub fn into_tensors(self) -> HashMap<String, Tensor> {
+        self.tensors
+    }
+
     /// Number of tensors in the file that no block asked for.
     pub fn unused(&self) -> usize {
         self.tensors.len().saturating_sub(self.used)
@@ -146,6 +151,24 @@ impl Source for Loader {
     }
 }
 
+/// `shape.iter().product()` values of `init` from `rng` (for the tensor called `name`).
+pub fn draw(
+    rng: &mut ChaCha8Rng,
+    name: &str,
+    shape: &[usize],
+    init: Init,
+) -> Result<Vec<f32>, NetError> {
+    let n: usize = shape.iter().product();
+    Ok(match init {
+        Init::Zeros => vec![0.0; n],
+        Init::Normal { mean, std } => {
+            let d =
+                Normal::new(mean, std).map_err(|e| NetError::Checkpoint(format!("{name}: {e}")))?;
+            (0..n).map(|_| d.sample(rng)).collect()
+        }
+    })
+}
+
 /// Draws every tensor from a seeded ChaCha8 stream and keeps it for saving.
 pub struct RandomInit {
     rng: ChaCha8Rng,
@@ -172,16 +195,7 @@ impl Source for RandomInit {
         if self.tensors.contains_key(name) {
             return Err(NetError::Checkpoint(format!("tensor {name} defined twice")));
         }
-        let n: usize = shape.iter().product();
-        let values: Vec<f32> = match init {
-            Init::Zeros => vec![0.0; n],
-            Init::Normal { mean, std } => {
-                let d = Normal::new(mean, std)
-                    .map_err(|e| NetError::Checkpoint(format!("{name}: {e}")))?;
-                (0..n).map(|_| d.sample(&mut self.rng)).collect()
-            }
-        };
-        let t = Tensor::from_vec(values, shape, &self.device)?;
+        let t = Tensor::from_vec(draw(&mut self.rng, name, shape, init)?, shape, &self.device)?;
         self.tensors.insert(name.to_string(), t.clone());
         Ok(t.to_dtype(self.dtype)?)
     }
@@ -277,22 +291,28 @@ fn read(dir: &Path, name: &str) -> Result<Vec<u8>, NetError> {
     std::fs::read(&path).map_err(|e| NetError::Checkpoint(format!("{}: {e}", path.display())))
 }
 
+/// The manifest of `dir` and every file it lists, each checked against its SHA-256.
+fn read_verified(dir: &Path) -> Result<(Manifest, BTreeMap<String, Vec<u8>>), NetError> {
+    let manifest_bytes = read(dir, MANIFEST_FILE)?;
+    let manifest = Manifest::from_json(&String::from_utf8_lossy(&manifest_bytes))?;
+    let mut contents = BTreeMap::new();
+    for (name, expected) in &manifest.files {
+        let bytes = read(dir, name)?;
+        let found = sha256_hex(&bytes);
+        if !found.eq_ignore_ascii_case(expected) {
+            return Err(NetError::Checkpoint(format!(
+                "{name}: SHA-256 {found} does not match the manifest's {expected}"
+            )));
+        }
+        contents.insert(name.clone(), bytes);
+    }
+    Ok((manifest, contents))
+}
+
 impl CheckpointFiles {
     /// Reads every file, verifies each SHA-256 from the manifest and parses the config.
     pub fn read(dir: &Path) -> Result<Self, NetError> {
-        let manifest_bytes = read(dir, MANIFEST_FILE)?;
-        let manifest = Manifest::from_json(&String::from_utf8_lossy(&manifest_bytes))?;
-        let mut contents = BTreeMap::new();
-        for (name, expected) in &manifest.files {
-            let bytes = read(dir, name)?;
-            let found = sha256_hex(&bytes);
-            if !found.eq_ignore_ascii_case(expected) {
-                return Err(NetError::Checkpoint(format!(
-                    "{name}: SHA-256 {found} does not match the manifest's {expected}"
-                )));
-            }
-            contents.insert(name.clone(), bytes);
-        }
+        let (manifest, mut contents) = read_verified(dir)?;
         let mut take = |name: &str| contents.remove(name).unwrap_or_default();
         let config_bytes = take(CONFIG_FILE);
         let config = NetConfig::from_json(&String::from_utf8_lossy(&config_bytes))?;
@@ -312,15 +332,19 @@ impl CheckpointFiles {
 }
 
 /// Writes `files` (name, bytes) into `dir` plus their manifest.
-pub fn write_with_manifest(dir: &Path, files: &[(&str, Vec<u8>)]) -> Result<Manifest, NetError> {
+pub fn write_with_manifest(
+    dir: &Path,
+    files: &[(impl AsRef<str>, impl AsRef<[u8]>)],
+) -> Result<Manifest, NetError> {
     std::fs::create_dir_all(dir)
         .map_err(|e| NetError::Checkpoint(format!("{}: {e}", dir.display())))?;
     let mut hashes = BTreeMap::new();
     for (name, bytes) in files {
+        let (name, bytes) = (name.as_ref(), bytes.as_ref());
         let path = dir.join(name);
         std::fs::write(&path, bytes)
             .map_err(|e| NetError::Checkpoint(format!("{}: {e}", path.display())))?;
-        hashes.insert((*name).to_string(), sha256_hex(bytes));
+        hashes.insert(name.to_string(), sha256_hex(bytes));
     }
     let manifest = Manifest {
         format: MANIFEST_FORMAT.into(),
@@ -351,23 +375,12 @@ pub fn export(src: &Path, dst: &Path, leave_out: &[&str]) -> Result<Manifest, Ne
             dst.display()
         )));
     }
-    let manifest_bytes = read(src, MANIFEST_FILE)?;
-    let manifest = Manifest::from_json(&String::from_utf8_lossy(&manifest_bytes))?;
-    let mut files = Vec::new();
-    for (name, expected) in &manifest.files {
-        if leave_out.contains(&name.as_str()) {
-            continue;
-        }
-        let bytes = read(src, name)?;
-        if !sha256_hex(&bytes).eq_ignore_ascii_case(expected) {
-            return Err(NetError::Checkpoint(format!(
-                "{name}: SHA-256 does not match the manifest of {}",
-                src.display()
-            )));
-        }
-        files.push((name.as_str(), bytes));
-    }
-    write_with_manifest(dst, &files)
+    let (_, contents) = read_verified(src)?;
+    let kept: Vec<(String, Vec<u8>)> = contents
+        .into_iter()
+        .filter(|(name, _)| !leave_out.contains(&name.as_str()))
+        .collect();
+    write_with_manifest(dst, &kept)
 }
 
 /// Serialises tensors to safetensors bytes in `dtype` (f32 or bf16).

@@ -93,6 +93,11 @@ impl Linear {
         })
     }
 
+    /// A layer from an `[out, in]` weight and optional bias already in hand.
+    pub fn from_parts(weight: Tensor, bias: Option<Tensor>) -> Result<Self, NetError> {
+        Ok(Self::from_transposed(weight.t()?.contiguous()?, bias))
+    }
+
     /// A layer from an `[in, out]` kernel and optional bias.
     pub fn from_transposed(weight_t: Tensor, bias: Option<Tensor>) -> Self {
         Self { weight_t, bias }

@@ -11,10 +11,9 @@ use std::collections::{BTreeMap, BTreeSet};
 use candle_core::{DType, Device, Tensor, Var};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use rand_distr::{Distribution, Normal};
 
 use crate::NetError;
-use crate::checkpoint::safetensors_bytes;
+use crate::checkpoint::{Loader, draw, safetensors_bytes};
 use crate::config::NetConfig;
 use crate::model::UsvlaNet;
 use crate::nn::{Init, Source, WEIGHT};
@@ -45,11 +44,11 @@ impl ParamStore {
         }
     }
 
-    /// A store holding exactly the tensors of a safetensors file, converted to `dtype`.
+    /// A store holding exactly the tensors of a safetensors file, named as
+    /// [`Loader`] names them, converted to `dtype`.
     pub fn from_safetensors(bytes: &[u8], device: &Device, dtype: DType) -> Result<Self, NetError> {
-        let raw = candle_core::safetensors::load_buffer(bytes, device)
-            .map_err(|e| NetError::Checkpoint(format!("weights: {e}")))?;
-        let vars = raw
+        let vars = Loader::from_bytes(bytes, device, dtype)?
+            .into_tensors()
             .into_iter()
             .map(|(name, t)| Ok((name, Var::from_tensor(&t.to_dtype(dtype)?)?)))
             .collect::<Result<_, NetError>>()?;
@@ -99,14 +98,18 @@ impl ParamStore {
         safetensors_bytes(&tensors, dtype)
     }
 
-    fn draw(&mut self, name: &str, shape: &[usize], init: Init) -> Result<Tensor, NetError> {
+    fn initial_value(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        init: Init,
+    ) -> Result<Tensor, NetError> {
         let Some(rng) = self.rng.as_mut() else {
             return Err(NetError::MissingTensor {
                 name: name.to_string(),
                 expected: shape.to_vec(),
             });
         };
-        let n: usize = shape.iter().product();
         let init = match init {
             w if w == WEIGHT && shape.len() >= 2 => {
                 let fan_in: usize = shape[1..].iter().product();
@@ -117,14 +120,7 @@ impl ParamStore {
             }
             other => other,
         };
-        let values: Vec<f32> = match init {
-            Init::Zeros => vec![0.0; n],
-            Init::Normal { mean, std } => {
-                let d = Normal::new(mean, std)
-                    .map_err(|e| NetError::Checkpoint(format!("{name}: {e}")))?;
-                (0..n).map(|_| d.sample(rng)).collect()
-            }
-        };
+        let values = draw(rng, name, shape, init)?;
         Ok(Tensor::from_vec(values, shape, &self.device)?.to_dtype(self.dtype)?)
     }
 }
@@ -144,7 +140,7 @@ impl Source for ParamStore {
             }
             return Ok(var.as_tensor().clone());
         }
-        let drawn = self.draw(name, shape, init)?;
+        let drawn = self.initial_value(name, shape, init)?;
         let var = Var::from_tensor(&drawn)?;
         let t = var.as_tensor().clone();
         self.vars.insert(name.to_string(), var);
