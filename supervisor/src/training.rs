@@ -169,10 +169,16 @@ fn to_image(rgb: &RgbImage) -> Result<Image, TrainError> {
         .map_err(|e| TrainError::Plan(e.to_string()))
 }
 
+/// Values of a pose: position, then three of rotation.
+const POSE_VALUES: usize = 6;
+
 /// Position, then roll-pitch-yaw, from a dataset pose (position, rotation vector).
 fn pose_rpy(values: &[f32]) -> Result<Vec<f64>, String> {
-    if values.len() != 6 {
-        return Err(format!("a pose has {} values, expected 6", values.len()));
+    if values.len() != POSE_VALUES {
+        return Err(format!(
+            "a pose has {} values, expected {POSE_VALUES}",
+            values.len()
+        ));
     }
     let v: Vec<f64> = values.iter().map(|&x| f64::from(x)).collect();
     let rpy = convert(
@@ -474,6 +480,15 @@ pub fn train(
             "--batch, --frame-stride, --checkpoint-every and --workers must be at least 1".into(),
         ));
     }
+    let (state_dim, action_dim) = (plan.config.state_dim, plan.config.action_dim);
+    if state_dim > POSE_VALUES || action_dim != POSE_VALUES {
+        return Err(TrainError::Plan(format!(
+            "the dataset's poses have {POSE_VALUES} values; the {} network has state_dim \
+             {state_dim} and action_dim {action_dim} (need at most {POSE_VALUES} and exactly \
+             {POSE_VALUES})",
+            plan.config.name
+        )));
+    }
     let device = Device::Cpu;
     let resuming = plan.resume && plan.out.join("trainer.json").exists();
     if plan.out.exists() && !resuming {
@@ -606,6 +621,32 @@ mod tests {
             "{}",
             stats.q99[3]
         );
+    }
+
+    #[test]
+    fn a_network_whose_dimensions_do_not_fit_the_poses_is_refused_before_anything_is_read() {
+        let mut config = NetConfig::micro();
+        config.action_dim = 3;
+        let plan = TrainPlan {
+            dataset: PathBuf::from("/nonexistent"),
+            config,
+            variant: Variant::Full,
+            out: PathBuf::from("/nonexistent-out"),
+            steps: 1,
+            schedule_steps: 1,
+            batch: 1,
+            seed: 0,
+            frame_stride: 1,
+            checkpoint_every: 1,
+            resume: false,
+            peak_lr: 1e-3,
+            workers: 1,
+            shift_px: 0,
+            command: String::new(),
+        };
+        let err = train(&plan, &mut |_| {}).unwrap_err().to_string();
+        assert!(err.contains("action_dim 3"), "{err}");
+        assert!(!err.contains('\n'), "{err}");
     }
 
     #[test]
