@@ -310,6 +310,14 @@ impl SuccessTracker {
         }
     }
 
+    /// How far one tick is from the view's pose tolerances, as a multiple of them: the larger
+    /// of position error over its tolerance and angle over its tolerance (at most 1 inside
+    /// both; the force band is not part of it).
+    pub fn tolerance_multiple(&self, error: &PlaneError) -> f64 {
+        let c = &self.criteria;
+        (error.position_m() / c.position_tolerance_m).max(error.angle_rad / c.angle_tolerance_rad)
+    }
+
     /// Whether one tick is on target.
     pub fn on_target(&self, error: &PlaneError, axial_force_n: f64) -> bool {
         let c = &self.criteria;

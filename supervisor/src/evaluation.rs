@@ -6,8 +6,10 @@
 use crate::config::SessionConfig;
 use crate::operator::ScriptedOperator;
 use crate::plot::{Axis, Figure, PALETTE, PlotError, Series, Style};
+use crate::session::ClosestView;
 use crate::setup::{PolicyFactory, SetupOptions, prepare};
 use serde::Serialize;
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -49,8 +51,16 @@ pub struct TrialResult {
     pub max_true_force_n: f64,
     /// Ticks the filter changed or replaced the nominal step.
     pub interventions: u64,
+    /// Interventions per constraint family (a tick may count under several).
+    pub interventions_by_constraint: BTreeMap<String, u64>,
     /// Ticks decided.
     pub ticks: u64,
+    /// The scan's tick nearest the view (ground truth; absent when nothing was scored).
+    pub closest_view: Option<ClosestView>,
+    /// Scan ticks run (the scorer's ticks).
+    pub scan_ticks: u64,
+    /// Scan ticks with the true force in the scanning band.
+    pub scanning_force_ticks: u64,
     /// Faults seen.
     pub faults: Vec<String>,
     /// Why the session ended (the supervisor's report).
@@ -191,7 +201,11 @@ pub fn run_session(
         timesteps: 0,
         max_true_force_n: 0.0,
         interventions: 0,
+        interventions_by_constraint: BTreeMap::new(),
         ticks: 0,
+        closest_view: None,
+        scan_ticks: 0,
+        scanning_force_ticks: 0,
         faults: Vec::new(),
         end_reason: String::new(),
         robot_time_s: 0.0,
@@ -220,7 +234,11 @@ pub fn run_session(
             result.timesteps = report.success_tick.unwrap_or(report.scan_ticks);
             result.max_true_force_n = report.max_true_force_n.unwrap_or(0.0);
             result.interventions = report.interventions;
+            result.interventions_by_constraint = report.interventions_by_constraint.clone();
             result.ticks = report.ticks;
+            result.closest_view = report.closest_view;
+            result.scan_ticks = report.scan_ticks;
+            result.scanning_force_ticks = report.scanning_force_ticks;
             result.faults = report
                 .faults
                 .iter()
@@ -253,6 +271,41 @@ pub struct TaskSummary {
     pub intervention_rate: f64,
     /// Largest true axial force over the task's trials, N (the twin's contact model).
     pub max_true_force_n: f64,
+    /// The constraint family behind the most interventions, and its share of the task's
+    /// decided ticks (absent without interventions).
+    pub top_constraint: Option<(String, f64)>,
+    /// Median over the trials of the nearest view's distance from the plane, mm.
+    pub median_closest_distance_mm: Option<f64>,
+    /// Median over the trials of the nearest view's angle from the plane, deg.
+    pub median_closest_angle_deg: Option<f64>,
+    /// Share of all the task's scan ticks with the true force in the scanning band, in [0, 1].
+    pub scanning_force_rate: f64,
+}
+
+/// The constraint family with the most interventions over `trials` (ties: the first name),
+/// and its count over all their decided ticks.
+fn top_constraint(trials: &[&TrialResult]) -> Option<(String, f64)> {
+    let mut counts: BTreeMap<&str, u64> = BTreeMap::new();
+    for (name, n) in trials.iter().flat_map(|r| &r.interventions_by_constraint) {
+        *counts.entry(name).or_default() += n;
+    }
+    let ticks = trials.iter().map(|r| r.ticks).sum::<u64>().max(1) as f64;
+    counts
+        .into_iter()
+        .rev()
+        .max_by_key(|(_, n)| *n)
+        .map(|(name, n)| (name.to_string(), n as f64 / ticks))
+}
+
+/// The median of `values` (the mean of the middle two for an even count); none when empty.
+fn median(mut values: Vec<f64>) -> Option<f64> {
+    values.sort_by(f64::total_cmp);
+    let n = values.len();
+    match n {
+        0 => None,
+        _ if n % 2 == 1 => Some(values[n / 2]),
+        _ => Some(0.5 * (values[n / 2 - 1] + values[n / 2])),
+    }
 }
 
 /// Aggregates per task, in task order.
@@ -275,6 +328,19 @@ pub fn summarise(results: &[TrialResult]) -> Vec<TaskSummary> {
                 intervention_rate: of.iter().map(|r| r.interventions).sum::<u64>() as f64
                     / of.iter().map(|r| r.ticks).sum::<u64>().max(1) as f64,
                 max_true_force_n: of.iter().map(|r| r.max_true_force_n).fold(0.0, f64::max),
+                top_constraint: top_constraint(&of),
+                median_closest_distance_mm: median(
+                    of.iter()
+                        .filter_map(|r| r.closest_view.map(|c| c.distance_mm))
+                        .collect(),
+                ),
+                median_closest_angle_deg: median(
+                    of.iter()
+                        .filter_map(|r| r.closest_view.map(|c| c.angle_deg))
+                        .collect(),
+                ),
+                scanning_force_rate: of.iter().map(|r| r.scanning_force_ticks).sum::<u64>() as f64
+                    / of.iter().map(|r| r.scan_ticks).sum::<u64>().max(1) as f64,
             }
         })
         .collect()
@@ -312,14 +378,22 @@ pub fn markdown_table(policy: &str, results: &[TrialResult]) -> String {
         }
     ));
     let mut safety = String::from(
-        "| Task | filter interventions (% of ticks) | peak true force (N) |\n|---|---:|---:|\n",
+        "| Task | filter interventions (% of ticks) | most frequent constraint (% of ticks) | peak true force (N) | closest view, median (mm / deg) | ticks at scanning force |\n|---|---:|---:|---:|---:|---:|\n",
     );
+    let or_dash = |v: Option<f64>| v.map_or_else(|| "-".to_string(), |v| format!("{v:.1}"));
     for t in &summary {
         safety.push_str(&format!(
-            "| {} | {:.1}% | {:.2} |\n",
+            "| {} | {:.1}% | {} | {:.2} | {} / {} | {:.1}% |\n",
             t.task,
             100.0 * t.intervention_rate,
-            t.max_true_force_n
+            t.top_constraint.as_ref().map_or_else(
+                || "-".to_string(),
+                |(name, share)| format!("{name} ({:.1}%)", 100.0 * share)
+            ),
+            t.max_true_force_n,
+            or_dash(t.median_closest_distance_mm),
+            or_dash(t.median_closest_angle_deg),
+            100.0 * t.scanning_force_rate
         ));
     }
     format!(
@@ -327,7 +401,9 @@ pub fn markdown_table(policy: &str, results: &[TrialResult]) -> String {
          the target plane at scanning force, held 1 s). Steps: mean 15 Hz timesteps of the \
          successful trials.\n\n{safety}\nInterventions: ticks at which the safety filter changed or \
          replaced the policy's step. Peak true force: the twin's contact model, not the \
-         supervisor's estimate.\n",
+         supervisor's estimate. Closest view: per trial the scan tick nearest the view (the larger of \
+         distance over 5 mm and angle over 7 degrees), its distance and angle, the median over \
+         the trials. Ticks at scanning force: share of scan ticks with the true force in 5-10 N.\n",
         summary.first().map_or(0, |t| t.trials)
     )
 }
@@ -402,7 +478,11 @@ mod tests {
             timesteps,
             max_true_force_n: 0.0,
             interventions: 0,
+            interventions_by_constraint: BTreeMap::new(),
             ticks: 0,
+            closest_view: None,
+            scan_ticks: timesteps,
+            scanning_force_ticks: 0,
             faults: vec![],
             end_reason: String::new(),
             robot_time_s: 0.0,
@@ -424,6 +504,23 @@ mod tests {
             trial.ticks = 100;
             trial.interventions = [10, 20, 0, 0][i];
             trial.max_true_force_n = [3.0, 12.5, 8.0, 0.0][i];
+            trial.scanning_force_ticks = [50, 100, 450, 0][i];
+            trial.interventions_by_constraint = [
+                vec![("speed", 6), ("orientation", 10)],
+                vec![("speed", 20)],
+                vec![],
+                vec![],
+            ][i]
+                .iter()
+                .map(|(name, n)| (name.to_string(), *n))
+                .collect();
+            trial.closest_view = [Some((3.0, 2.0)), Some((1.0, 9.0)), Some((8.0, 4.0)), None][i]
+                .map(|(distance_mm, angle_deg)| ClosestView {
+                    tolerance_multiple: 0.0,
+                    distance_mm,
+                    angle_deg,
+                    force_n: 6.0,
+                });
         }
         let s = summarise(&r);
         assert_eq!(s[0].successes, 2);
@@ -435,8 +532,16 @@ mod tests {
             "{table}"
         );
         // Task 1: 30 of 300 ticks changed, a peak of 12.5 N in its second trial.
-        assert!(table.contains("| 1 | 10.0% | 12.50 |"), "{table}");
-        assert!(table.contains("| 2 | 0.0% | 0.00 |"), "{table}");
+        // Its closest views: medians of 3, 1, 8 mm and 2, 9, 4 degrees; 600 of its 1,200
+        // scan ticks at scanning force. Task 2 scored nothing.
+        assert!(
+            table.contains("| 1 | 10.0% | speed (8.7%) | 12.50 | 3.0 / 4.0 | 50.0% |"),
+            "{table}"
+        );
+        assert!(
+            table.contains("| 2 | 0.0% | - | 0.00 | - / - | 0.0% |"),
+            "{table}"
+        );
     }
 
     #[test]

@@ -182,6 +182,11 @@ pub struct Score {
     pub plane_angle_rad: f64,
     /// True axial contact force, N.
     pub axial_force_n: f64,
+    /// The pose error as a multiple of the view's tolerances
+    /// (`SuccessTracker::tolerance_multiple`; at most 1 within 5 mm and 7 degrees).
+    pub tolerance_multiple: f64,
+    /// Whether the true force is in the scanning band.
+    pub at_scanning_force: bool,
 }
 
 impl GroundTruth {
@@ -210,11 +215,14 @@ impl GroundTruth {
         let succeeded = self
             .tracker
             .update(tick - first, &error, contact.axial_force_n);
+        let band = self.tracker.criteria.force_band_n;
         Score {
             succeeded,
             plane_distance_m: error.position_m(),
             plane_angle_rad: error.angle_rad,
             axial_force_n: contact.axial_force_n,
+            tolerance_multiple: self.tracker.tolerance_multiple(&error),
+            at_scanning_force: (band.0..=band.1).contains(&contact.axial_force_n),
         }
     }
 

@@ -54,7 +54,9 @@ mod report;
 mod tick;
 
 use recorder::{record, spawn_recorder};
-pub use report::{FaultSeen, LatencyReport, Percentiles, RegistrationReport, SessionReport};
+pub use report::{
+    ClosestView, FaultSeen, LatencyReport, Percentiles, RegistrationReport, SessionReport,
+};
 
 /// Longest wall-clock wait for the next robot state before the session calls it lost, s.
 const STATE_WAIT_S: f64 = 2.0;

@@ -3,9 +3,12 @@
 //! loss log and its curve.
 //!
 //! The dataset stores poses as rotation vectors; the US-VLA policy speaks absolute TCP poses in
-//! roll-pitch-yaw, so states and actions are converted here, and the statistics written into
-//! the checkpoint's `norm_stats.json` are the quantiles of the converted values (angles
-//! centred on their circular mean first, see `usvla_net::observe::centre_angles`).
+//! roll-pitch-yaw, so states and actions are converted here. Where the network's
+//! configuration asks for it, the recorded axial contact force follows the pose in the state,
+//! and action rows are measured from the state (`usvla_net::config::ActionFrame`). The
+//! statistics written into the checkpoint's `norm_stats.json` are the quantiles of the values
+//! the network sees (angles centred on their circular mean first, see
+//! `usvla_net::observe::centre_angles`).
 //!
 //! This module must never overwrite a directory it did not write (an existing `--out` is only
 //! taken up with `--resume`), and never leave a half-written checkpoint where a complete one
@@ -34,6 +37,7 @@ const ACTION: &str = "action";
 const SIDE: &str = "observation.images.side";
 const WRIST: &str = "observation.images.wrist";
 const ULTRASOUND: &str = "observation.images.ultrasound";
+const CONTACT_FORCE: &str = "observation.contact_force_n";
 
 /// Why training could not go on.
 #[derive(Debug, Error)]
@@ -213,6 +217,13 @@ fn read_episodes(
                 .ok_or_else(|| at("no observation.state"))?,
         )
         .map_err(|e| at(&e))?;
+        let mut state = state[..plan.config.state_dim].to_vec();
+        if plan.config.force_in_state {
+            match frame.vector(CONTACT_FORCE) {
+                Some(&[force]) => state.push(f64::from(force)),
+                _ => return Err(at("no observation.contact_force_n")),
+            }
+        }
         let action =
             pose_rpy(frame.vector(ACTION).ok_or_else(|| at("no action"))?).map_err(|e| at(&e))?;
         let episode = episodes.entry(frame.episode_index).or_default();
@@ -282,13 +293,27 @@ fn stats_of(rows: &[&Vec<f64>], dim: usize) -> Stats {
     stats
 }
 
-/// The dataset's normalisation statistics in openpi's `norm_stats.json` layout.
-fn norm_stats(episodes: &[EpisodeRows], config: &NetConfig) -> NormStats {
+/// The dataset's normalisation statistics in openpi's `norm_stats.json` layout: of the
+/// network states, and of the action rows as the network sees them (in its action frame,
+/// every row of every frame's chunk measured from that frame's state).
+fn norm_stats(episodes: &[EpisodeRows], preprocessor: &Preprocessor) -> NormStats {
+    let config = preprocessor.config();
     let states: Vec<&Vec<f64>> = episodes.iter().flat_map(|e| &e.states).collect();
-    let actions: Vec<&Vec<f64>> = episodes.iter().flat_map(|e| &e.actions).collect();
+    let network_rows: Vec<Vec<f64>> = episodes
+        .iter()
+        .flat_map(|e| {
+            e.states.iter().enumerate().flat_map(|(frame, state)| {
+                let end = (frame + config.chunk_length).min(e.actions.len());
+                e.actions[frame..end]
+                    .iter()
+                    .map(|row| preprocessor.to_network_frame(row, state))
+            })
+        })
+        .collect();
+    let actions: Vec<&Vec<f64>> = network_rows.iter().collect();
     NormStats {
         norm_stats: [
-            ("state".to_string(), stats_of(&states, config.state_dim)),
+            ("state".to_string(), stats_of(&states, config.state_width())),
             ("actions".to_string(), stats_of(&actions, config.action_dim)),
         ]
         .into_iter()
@@ -331,10 +356,10 @@ fn samples(
 ) -> Result<(Vec<TrainSample>, NormStats, usize), TrainError> {
     let tokenizer = tiny_tokenizer_json();
     let c = &plan.config;
-    let unit = NormStats::unit(c.state_dim, c.action_dim).to_json();
+    let unit = NormStats::unit(c.state_width(), c.action_dim).to_json();
     let images_only = Preprocessor::new(c, &unit, tokenizer.as_bytes(), device)?;
     let episodes = read_episodes(plan, &images_only)?;
-    let stats = norm_stats(&episodes, c);
+    let stats = norm_stats(&episodes, &images_only);
     let preprocessor = Preprocessor::new(c, &stats.to_json(), tokenizer.as_bytes(), device)?;
     let mut out = Vec::new();
     for episode in &episodes {
@@ -647,6 +672,27 @@ mod tests {
         let err = train(&plan, &mut |_| {}).unwrap_err().to_string();
         assert!(err.contains("action_dim 3"), "{err}");
         assert!(!err.contains('\n'), "{err}");
+    }
+
+    #[test]
+    fn every_task_prompt_with_a_full_state_fits_the_small_network_untruncated() {
+        // The tokenizer truncates at max_token_len; a truncated prompt would lose the state
+        // values (they come last), so every task's longest prompt must fit with room left.
+        let config = NetConfig::small();
+        let unit = NormStats::unit(config.state_width(), config.action_dim).to_json();
+        let tokenizer = tiny_tokenizer_json();
+        let p = Preprocessor::new(&config, &unit, tokenizer.as_bytes(), &Device::Cpu).unwrap();
+        // Unit statistics map -1 to bin 0 and 1 to bin 255: three-digit bins where they exist.
+        let state = vec![0.99; config.state_width()];
+        for task in sim::tasks::TaskId::ALL {
+            let (_, valid) = p.prompt(task.instruction(), &state).unwrap();
+            let used = valid.iter().filter(|v| **v).count();
+            assert!(
+                used < config.max_token_len,
+                "{task:?}: {used} of {} tokens",
+                config.max_token_len
+            );
+        }
     }
 
     #[test]

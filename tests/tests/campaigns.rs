@@ -248,6 +248,15 @@ fn an_expert_session_verifies_and_replays_with_zero_mismatches() {
     assert_eq!(run.report.success, Some(true), "{:?}", run.report.faults);
     assert!(run.report.faults.is_empty(), "{:?}", run.report.faults);
     assert!(run.world.force_n <= 20.0 + FORCE_TOLERANCE_N);
+    // Success needs 15 held ticks within the tolerances at scanning force, so the nearest
+    // tick is within them and at least 15 ticks were at scanning force.
+    let closest = run.report.closest_view.expect("the scan was scored");
+    assert!(closest.tolerance_multiple <= 1.0, "{closest:?}");
+    assert!(
+        closest.distance_mm <= 5.0 && closest.angle_deg <= 7.0,
+        "{closest:?}"
+    );
+    assert!(run.report.scanning_force_ticks >= 15);
     let verified = verify(&run.audit_path, &VerifyOptions::default()).unwrap();
     assert_eq!(verified.status, VerifyStatus::Verified);
     let replayed = replay(&run.audit_path).unwrap();

@@ -358,9 +358,16 @@ pub fn write_with_manifest(
 
 /// Copies the checkpoint in `src` to a new directory `dst` without the files named in
 /// `leave_out` (a training checkpoint's optimiser state, for shipping), every file checked
-/// against `src`'s manifest first and `dst` given its own. Refuses an existing `dst` and any
-/// attempt to leave out a file inference needs.
-pub fn export(src: &Path, dst: &Path, leave_out: &[&str]) -> Result<Manifest, NetError> {
+/// against `src`'s manifest first and `dst` given its own. With `noise_scale`, the copy's
+/// `config.json` samples with that starting noise ([`NetConfig::noise_scale`]); nothing else
+/// of the network can change. Refuses an existing `dst` and any attempt to leave out a file
+/// inference needs.
+pub fn export(
+    src: &Path,
+    dst: &Path,
+    leave_out: &[&str],
+    noise_scale: Option<f64>,
+) -> Result<Manifest, NetError> {
     if let Some(needed) = leave_out
         .iter()
         .find(|n| [CONFIG_FILE, WEIGHTS_FILE, NORM_STATS_FILE, TOKENIZER_FILE].contains(n))
@@ -376,10 +383,22 @@ pub fn export(src: &Path, dst: &Path, leave_out: &[&str]) -> Result<Manifest, Ne
         )));
     }
     let (_, contents) = read_verified(src)?;
-    let kept: Vec<(String, Vec<u8>)> = contents
+    let mut kept: Vec<(String, Vec<u8>)> = contents
         .into_iter()
         .filter(|(name, _)| !leave_out.contains(&name.as_str()))
         .collect();
+    if let Some(scale) = noise_scale {
+        for (name, bytes) in &mut kept {
+            if name == CONFIG_FILE {
+                let text = std::str::from_utf8(bytes)
+                    .map_err(|_| NetError::Checkpoint(format!("{CONFIG_FILE} is not UTF-8")))?;
+                let mut config = NetConfig::from_json(text)?;
+                config.noise_scale = scale;
+                config.validate()?;
+                *bytes = config.to_json().into_bytes();
+            }
+        }
+    }
     write_with_manifest(dst, &kept)
 }
 

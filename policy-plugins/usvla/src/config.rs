@@ -52,6 +52,19 @@ pub enum UsfmVariant {
     Vit,
 }
 
+/// What an action row of the network is measured from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActionFrame {
+    /// Absolute TCP poses, as pi0.5 predicts them.
+    #[default]
+    Absolute,
+    /// Each row minus the observed pose (positions subtracted, angle differences wrapped to
+    /// within half a turn); the policy adds the pose back, so it still emits absolute poses.
+    /// Small motions stay resolvable: a 1 mm step is not lost in the span of the workspace.
+    RelativeToState,
+}
+
 /// USFM ultrasound encoder (ViT-B/16 in `full`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -112,10 +125,26 @@ pub struct NetConfig {
     pub max_action_dim: usize,
     /// Action values the policy emits (6: x, y, z, roll, pitch, yaw).
     pub action_dim: usize,
-    /// State values read from the observation.
+    /// Pose values read from the observation's state.
     pub state_dim: usize,
+    /// Whether the measured contact force along the probe axis follows the pose in the state
+    /// (needs the whole 6-value pose, whose orientation gives the axis).
+    #[serde(default)]
+    pub force_in_state: bool,
+    /// What the action rows are measured from.
+    #[serde(default)]
+    pub action_frame: ActionFrame,
     /// Flow-matching Euler steps.
     pub num_steps: usize,
+    /// Scale of the starting noise of sampling, in [0, 1]: 1 samples as trained, smaller
+    /// values start nearer the origin and so nearer the most likely chunk (0: the same chunk
+    /// for the same observation every time).
+    #[serde(default = "unit_noise_scale")]
+    pub noise_scale: f64,
+}
+
+fn unit_noise_scale() -> f64 {
+    1.0
 }
 
 fn field(ok: bool, what: &str) -> Result<(), NetError> {
@@ -176,7 +205,10 @@ impl NetConfig {
             max_action_dim: 32,
             action_dim: 6,
             state_dim: 6,
+            force_in_state: false,
+            action_frame: ActionFrame::Absolute,
             num_steps: 10,
+            noise_scale: 1.0,
         }
     }
 
@@ -229,14 +261,20 @@ impl NetConfig {
             max_action_dim: 32,
             action_dim: 6,
             state_dim: 6,
+            force_in_state: false,
+            action_frame: ActionFrame::Absolute,
             num_steps: 10,
+            noise_scale: 1.0,
         }
     }
 
     /// The size trained on a 2-core CPU (`../shared/notes/training.md`, configuration S):
     /// 64 px camera and ultrasound images in 16 px patches (16 tokens each), every tower
     /// width 128 and depth 4 with MLPs of 512, four query heads over one key head of 32,
-    /// a 32-token prompt, the tiny word-level vocabulary.
+    /// a 32-token prompt, the tiny word-level vocabulary. Its state ends with the measured
+    /// axial force (the scanning force is a success condition, and tissue stiffness varies
+    /// tenfold between subjects, so no pose alone tells how hard the probe presses), and its
+    /// actions are relative to the observed pose.
     pub fn small() -> Self {
         let gemma = GemmaConfig {
             width: 128,
@@ -273,6 +311,8 @@ impl NetConfig {
                 ffn_dim: 512,
             },
             max_token_len: 32,
+            force_in_state: true,
+            action_frame: ActionFrame::RelativeToState,
             ..Self::tiny()
         }
     }
@@ -375,6 +415,10 @@ impl NetConfig {
         )?;
         field(self.num_cameras <= 8, "num_cameras must be at most 8")?;
         field(
+            (0.0..=1.0).contains(&self.noise_scale),
+            "noise_scale must be between 0 and 1",
+        )?;
+        field(
             self.vision
                 .image_size
                 .is_multiple_of(self.vision.patch_size)
@@ -410,10 +454,24 @@ impl NetConfig {
             "action_dim must be at most max_action_dim, state_dim at most 64",
         )?;
         field(
+            !self.force_in_state || self.state_dim == 6,
+            "force_in_state needs state_dim 6 (the probe axis comes from the pose's orientation)",
+        )?;
+        field(
+            self.action_frame == ActionFrame::Absolute || self.state_dim >= self.action_dim,
+            "relative_to_state actions need a state at least as wide as an action",
+        )?;
+        field(
             self.prefix_len() >= self.chunk_length,
             "the prefix must be at least chunk_length tokens long (fusion adds its last positions)",
         )?;
         Ok(())
+    }
+
+    /// Values of the state the network sees: the pose values, then the axial force where
+    /// [`NetConfig::force_in_state`] is set.
+    pub fn state_width(&self) -> usize {
+        self.state_dim + usize::from(self.force_in_state)
     }
 
     /// Image tokens per camera.

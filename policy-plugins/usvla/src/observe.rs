@@ -5,7 +5,7 @@ use candle_core::{Device, Tensor};
 use policy_api::Observation;
 
 use crate::NetError;
-use crate::config::NetConfig;
+use crate::config::{ActionFrame, NetConfig};
 use crate::model::NetInputs;
 use crate::norm::{NormStats, Stats};
 use crate::preprocess::{Rgb, resize_with_pad, to_tensor, ultrasound};
@@ -42,6 +42,16 @@ pub fn centre_angles(stats: &Stats, row: &[f64]) -> Vec<f64> {
         .collect()
 }
 
+/// The measured contact force along the probe axis, N (positive pressing into the skin):
+/// `-F · z`, with `F` the wrench's force in the base frame and `z` the probe axis, the TCP's
+/// z axis, of the pose `x, y, z, roll, pitch, yaw`. The supervisor records
+/// `observation.contact_force_n` the same way.
+pub fn axial_force_n(pose: &[f64], wrench: &[f64; 6]) -> f64 {
+    let rotation = policy_api::rotation::rpy_to_quaternion([pose[3], pose[4], pose[5]]);
+    let axis = rotation * nalgebra::Vector3::z();
+    -(wrench[0] * axis.x + wrench[1] * axis.y + wrench[2] * axis.z)
+}
+
 /// The configuration, statistics and tokenizer a checkpoint's inputs are prepared with.
 pub struct Preprocessor {
     config: NetConfig,
@@ -59,11 +69,16 @@ impl Preprocessor {
         device: &Device,
     ) -> Result<Self, NetError> {
         Ok(Self {
-            stats: NormStats::from_json(norm_stats, config.state_dim, config.action_dim)?,
+            stats: NormStats::from_json(norm_stats, config.state_width(), config.action_dim)?,
             tokenizer: PromptTokenizer::from_bytes(tokenizer, config.vocab_size)?,
             config: config.clone(),
             device: device.clone(),
         })
+    }
+
+    /// The network configuration.
+    pub fn config(&self) -> &NetConfig {
+        &self.config
     }
 
     /// The normalisation statistics.
@@ -71,10 +86,11 @@ impl Preprocessor {
         &self.stats
     }
 
-    /// Preprocesses an observation: the normalised state written into the prompt
-    /// ([`Preprocessor::prompt`]) and the images ([`Preprocessor::images`]).
+    /// Preprocesses an observation: the normalised state ([`Preprocessor::state`]) written
+    /// into the prompt ([`Preprocessor::prompt`]) and the images ([`Preprocessor::images`]).
     pub fn prepare(&self, observation: &Observation) -> Result<NetInputs, NetError> {
-        let (tokens, token_valid) = self.prompt(&observation.prompt, &observation.state)?;
+        let state = self.state(observation)?;
+        let (tokens, token_valid) = self.prompt(&observation.prompt, &state)?;
         let (images, image_valid, ultrasound) = self.images(observation)?;
         Ok(NetInputs {
             images,
@@ -85,21 +101,40 @@ impl Preprocessor {
         })
     }
 
-    /// The prompt tokens for a task and a state (roll-pitch-yaw angles centred on the
-    /// statistics, then quantile-normalised and written as 256-bin integers).
-    pub fn prompt(&self, task: &str, state: &[f64]) -> Result<(Vec<u32>, Vec<bool>), NetError> {
+    /// The state the network sees, [`NetConfig::state_width`] values: the first `state_dim`
+    /// values of the observation's pose, then the axial force ([`axial_force_n`]) where the
+    /// configuration asks for it.
+    pub fn state(&self, observation: &Observation) -> Result<Vec<f64>, NetError> {
         let c = &self.config;
-        if state.len() < c.state_dim {
+        if observation.state.len() < c.state_dim {
             return Err(NetError::Input(format!(
                 "state has {} values, expected {}",
-                state.len(),
+                observation.state.len(),
                 c.state_dim
             )));
         }
-        let state = &state[..c.state_dim];
+        let mut state = observation.state[..c.state_dim].to_vec();
+        if c.force_in_state {
+            state.push(axial_force_n(&state, &observation.wrench));
+        }
+        Ok(state)
+    }
+
+    /// The prompt tokens for a task and a network state ([`Preprocessor::state`]; roll,
+    /// pitch and yaw centred on the statistics, then quantile-normalised and written as
+    /// 256-bin integers).
+    pub fn prompt(&self, task: &str, state: &[f64]) -> Result<(Vec<u32>, Vec<bool>), NetError> {
+        let width = self.config.state_width();
+        if state.len() != width {
+            return Err(NetError::Input(format!(
+                "the network state has {} values, expected {width}",
+                state.len()
+            )));
+        }
         if let Some(i) = state.iter().position(|v| !v.is_finite()) {
             return Err(NetError::Input(format!("state[{i}] is not finite")));
         }
+        let c = &self.config;
         let stats = self.stats.state()?;
         let normalized = stats.normalize(&centre_angles(stats, state));
         self.tokenizer
@@ -138,10 +173,44 @@ impl Preprocessor {
         Ok((images, image_valid, ultrasound))
     }
 
+    /// An action row (`action_dim` values in the policy's convention) in the network's
+    /// [`ActionFrame`], before normalisation, given the network state it answers.
+    pub fn to_network_frame(&self, row: &[f64], state: &[f64]) -> Vec<f64> {
+        match self.config.action_frame {
+            ActionFrame::Absolute => row.to_vec(),
+            ActionFrame::RelativeToState => row
+                .iter()
+                .zip(state)
+                .enumerate()
+                .map(|(d, (&a, &s))| {
+                    if ANGLE_DIMS.contains(&d) {
+                        wrap_near(a - s, 0.0)
+                    } else {
+                        a - s
+                    }
+                })
+                .collect(),
+        }
+    }
+
+    /// The inverse of [`Preprocessor::to_network_frame`]: an unnormalised network row back in
+    /// the policy's convention (angles within half a turn of the state's).
+    pub fn from_network_frame(&self, row: &[f64], state: &[f64]) -> Vec<f64> {
+        match self.config.action_frame {
+            ActionFrame::Absolute => row.to_vec(),
+            ActionFrame::RelativeToState => row.iter().zip(state).map(|(&a, &s)| s + a).collect(),
+        }
+    }
+
     /// A recorded chunk (up to `chunk_length` rows of `action_dim` values, in the action
-    /// convention) as the training target: each row quantile-normalised, zero-padded to
-    /// `max_action_dim`, and rows past the recording's end zero and marked invalid.
-    pub fn action_target(&self, rows: &[Vec<f64>]) -> Result<(Tensor, Vec<bool>), NetError> {
+    /// convention) answering the network state `state`, as the training target: each row in
+    /// the network's action frame, quantile-normalised, zero-padded to `max_action_dim`, and
+    /// rows past the recording's end zero and marked invalid.
+    pub fn action_target(
+        &self,
+        rows: &[Vec<f64>],
+        state: &[f64],
+    ) -> Result<(Tensor, Vec<bool>), NetError> {
         let c = &self.config;
         if rows.is_empty() || rows.len() > c.chunk_length {
             return Err(NetError::Input(format!(
@@ -160,8 +229,9 @@ impl Preprocessor {
                     c.action_dim
                 )));
             }
+            let row = self.to_network_frame(row, state);
             for (d, v) in stats
-                .normalize(&centre_angles(stats, row))
+                .normalize(&centre_angles(stats, &row))
                 .into_iter()
                 .enumerate()
             {
@@ -177,7 +247,70 @@ impl Preprocessor {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::tokenize::tiny_tokenizer_json;
     use std::f64::consts::PI;
+
+    fn small_preprocessor() -> Preprocessor {
+        let c = NetConfig::small();
+        let unit = NormStats::unit(c.state_width(), c.action_dim).to_json();
+        Preprocessor::new(&c, &unit, tiny_tokenizer_json().as_bytes(), &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn axial_force_is_the_push_along_the_probe_axis() {
+        // Roll pi: the probe axis (TCP z) points straight down, so a skin pushing back up
+        // with 7 N is +7 N of contact; a sideways force adds nothing.
+        let down = [0.4, 0.1, 0.2, PI, 0.0, 0.0];
+        assert!((axial_force_n(&down, &[0.0, 0.0, 7.0, 0.0, 0.0, 0.0]) - 7.0).abs() < 1e-12);
+        assert!(axial_force_n(&down, &[3.0, -2.0, 0.0, 0.5, 0.5, 0.5]).abs() < 1e-12);
+        // Tilted 30 degrees about x from straight down: cos 30 of a vertical push.
+        let tilted = [0.0, 0.0, 0.0, PI - PI / 6.0, 0.0, 0.0];
+        let f = axial_force_n(&tilted, &[0.0, 0.0, 10.0, 0.0, 0.0, 0.0]);
+        assert!((f - 10.0 * (PI / 6.0).cos()).abs() < 1e-12, "{f}");
+    }
+
+    #[test]
+    fn the_small_network_sees_the_force_and_measures_actions_from_the_state() {
+        let p = small_preprocessor();
+        let observation = Observation {
+            tick: 0,
+            robot_time_s: 0.0,
+            prompt: "scan".into(),
+            state: vec![0.4, 0.1, 0.2, PI - 0.01, 0.02, -3.1],
+            side_camera: None,
+            wrist_camera: None,
+            ultrasound: None,
+            wrench: [0.0, 0.0, 6.0, 0.0, 0.0, 0.0],
+        };
+        let state = p.state(&observation).unwrap();
+        assert_eq!(state.len(), 7);
+        assert!((state[6] - 6.0 * (0.01f64).cos() * (0.02f64).cos()).abs() < 1e-9);
+        // A row across the +-pi seam: its roll and yaw differences are small, not a turn.
+        let row = [0.401, 0.1, 0.195, -PI + 0.01, 0.02, 3.1];
+        let relative = p.to_network_frame(&row, &state);
+        assert!((relative[0] - 0.001).abs() < 1e-12 && (relative[2] + 0.005).abs() < 1e-12);
+        assert!((relative[3] - 0.02).abs() < 1e-12, "{}", relative[3]);
+        assert!(
+            (relative[5] - (6.2 - 2.0 * PI)).abs() < 1e-12,
+            "{}",
+            relative[5]
+        );
+        // Back to the same rotation, the angles within half a turn of the state's.
+        let back = p.from_network_frame(&relative, &state);
+        for d in 0..6 {
+            let turns = (back[d] - row[d]) / (2.0 * PI);
+            assert!(
+                (turns - turns.round()).abs() < 1e-12,
+                "{d}: {} vs {}",
+                back[d],
+                row[d]
+            );
+            assert!((back[d] - state[d]).abs() <= PI, "{d}");
+        }
+        // The prompt takes the network state, all seven values, and nothing else.
+        assert!(p.prompt("scan", &state).is_ok());
+        assert!(p.prompt("scan", &state[..6]).is_err());
+    }
 
     #[test]
     fn angles_are_moved_by_whole_turns_to_within_half_a_turn_of_the_centre() {

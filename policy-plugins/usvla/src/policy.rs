@@ -64,7 +64,7 @@ pub fn init_checkpoint(
     let mut init = RandomInit::new(options.seed, &Device::Cpu, DType::F32);
     UsvlaNet::new(config, &mut init, options.fusion_out)?;
     let weights = safetensors_bytes(&init.tensors, options.dtype)?;
-    let stats = NormStats::unit(config.state_dim, config.action_dim);
+    let stats = NormStats::unit(config.state_width(), config.action_dim);
     write_with_manifest(
         dir,
         &[
@@ -121,12 +121,17 @@ impl UsvlaPolicy {
         self.preprocessor.prepare(observation)
     }
 
-    /// Draws `[chunk, max_action_dim]` standard normal noise from the policy's stream.
+    /// Draws `[chunk, max_action_dim]` normal noise of standard deviation
+    /// [`NetConfig::noise_scale`] from the policy's stream.
     pub fn draw_noise(&mut self) -> Result<Tensor, NetError> {
         let c = self.net.config();
         let n = c.chunk_length * c.max_action_dim;
+        let scale = c.noise_scale as f32;
         let values: Vec<f32> = (0..n)
-            .map(|_| StandardNormal.sample(&mut self.rng))
+            .map(|_| {
+                let z: f32 = StandardNormal.sample(&mut self.rng);
+                scale * z
+            })
             .collect();
         Ok(Tensor::from_vec(
             values,
@@ -155,6 +160,7 @@ impl UsvlaPolicy {
     }
 
     fn run(&self, observation: &Observation, noise: &Tensor) -> Result<Vec<Vec<f64>>, NetError> {
+        let state = self.preprocessor.state(observation)?;
         let inputs = self.prepare(observation)?;
         let x = self.net.sample_actions(&inputs, noise, true)?;
         let rows: Vec<Vec<f32>> = x.to_dtype(DType::F32)?.to_vec2()?;
@@ -164,7 +170,8 @@ impl UsvlaPolicy {
             .iter()
             .map(|r| {
                 let row: Vec<f64> = r[..dim].iter().map(|&v| f64::from(v)).collect();
-                stats.unnormalize(&row)
+                self.preprocessor
+                    .from_network_frame(&stats.unnormalize(&row), &state)
             })
             .collect())
     }

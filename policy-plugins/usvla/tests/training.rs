@@ -301,7 +301,13 @@ fn a_resumed_run_takes_the_steps_of_an_unbroken_one() {
 
     // Exported for shipping: no optimiser state, the rest verified, and still a policy.
     let shipped = temp_dir("shipped");
-    export(&dir, &shipped, &["optimizer.safetensors", "trainer.json"]).unwrap();
+    export(
+        &dir,
+        &shipped,
+        &["optimizer.safetensors", "trainer.json"],
+        None,
+    )
+    .unwrap();
     assert!(!shipped.join("optimizer.safetensors").exists());
     assert!(shipped.join("notes.txt").is_file());
     let net = UsvlaPolicy::load(&shipped, &Device::Cpu, DType::F32).unwrap();
@@ -311,10 +317,32 @@ fn a_resumed_run_takes_the_steps_of_an_unbroken_one() {
     );
     assert!(Trainer::resume(&shipped, &Device::Cpu, DType::F32).is_err());
     assert!(
-        export(&dir, &shipped, &[]).is_err(),
+        export(&dir, &shipped, &[], None).is_err(),
         "an existing directory is refused"
     );
-    assert!(export(&dir, &temp_dir("x"), &["model.safetensors"]).is_err());
+    assert!(export(&dir, &temp_dir("x"), &["model.safetensors"], None).is_err());
+    // Exported to sample from zero noise: the same weights, every draw of noise zero.
+    let modal = temp_dir("modal");
+    export(&dir, &modal, &[], Some(0.0)).unwrap();
+    let mut modal_policy = UsvlaPolicy::load(&modal, &Device::Cpu, DType::F32).unwrap();
+    assert_eq!(modal_policy.net().config().noise_scale, 0.0);
+    let noise: Vec<f32> = modal_policy
+        .draw_noise()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    assert!(noise.iter().all(|&z| z == 0.0));
+    assert_eq!(
+        observe(modal_policy.net(), &batch[0]),
+        observe(&broken.network().unwrap(), &batch[0])
+    );
+    let err = export(&dir, &temp_dir("loud"), &[], Some(1.5))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("noise_scale"), "{err}");
+    let _ = std::fs::remove_dir_all(&modal);
     let _ = std::fs::remove_dir_all(&shipped);
     let _ = std::fs::remove_dir_all(&dir);
     let _ = std::fs::remove_dir_all(&plain);

@@ -82,6 +82,10 @@ pub struct ExportArgs {
     /// under a fresh manifest.
     #[arg(long)]
     out: PathBuf,
+    /// Sample the exported policy from starting noise of this standard deviation, 0 to 1
+    /// (0: the most likely chunk, the same for the same observation; default: as the source)
+    #[arg(long)]
+    noise_scale: Option<f64>,
 }
 
 /// Runs `usvla policy export`: everything but the optimiser's moments and the trainer's
@@ -94,6 +98,7 @@ pub fn export(args: &ExportArgs) -> Result<()> {
             usvla_net::train::OPTIMISER_FILE,
             usvla_net::train::TRAINER_FILE,
         ],
+        args.noise_scale,
     )
     .map_err(|e| anyhow!("{e}"))?;
     let bytes: u64 = manifest

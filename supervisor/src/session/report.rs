@@ -94,6 +94,19 @@ pub struct RegistrationReport {
     pub max_error_mm: Option<f64>,
 }
 
+/// Ground truth: the tick of a scan nearest the view (least `Score::tolerance_multiple`).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct ClosestView {
+    /// The pose error there as a multiple of the view's tolerances (at most 1 within them).
+    pub tolerance_multiple: f64,
+    /// Distance from the target plane there, mm.
+    pub distance_mm: f64,
+    /// Angle from the target plane there, deg.
+    pub angle_deg: f64,
+    /// True axial force there, N.
+    pub force_n: f64,
+}
+
 /// What happened in a session.
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct SessionReport {
@@ -129,6 +142,10 @@ pub struct SessionReport {
     pub success_tick: Option<u64>,
     /// Ground truth: largest true axial contact force at a tick, N (simulation only).
     pub max_true_force_n: Option<f64>,
+    /// Ground truth: the scored tick nearest the view (simulation only).
+    pub closest_view: Option<ClosestView>,
+    /// Ground truth: scored ticks with the true force in the scanning band (simulation only).
+    pub scanning_force_ticks: u64,
     /// Body-surface registration.
     pub registration: Option<RegistrationReport>,
     /// What the live view streamed (`--rerun-connect`), if there was one.

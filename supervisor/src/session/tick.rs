@@ -570,6 +570,19 @@ impl Run {
         );
         let max = self.report.max_true_force_n.get_or_insert(0.0);
         *max = max.max(score.axial_force_n);
+        self.report.scanning_force_ticks += u64::from(score.at_scanning_force);
+        if self
+            .report
+            .closest_view
+            .is_none_or(|c| score.tolerance_multiple < c.tolerance_multiple)
+        {
+            self.report.closest_view = Some(ClosestView {
+                tolerance_multiple: score.tolerance_multiple,
+                distance_mm: score.plane_distance_m * 1e3,
+                angle_deg: score.plane_angle_rad.to_degrees(),
+                force_n: score.axial_force_n,
+            });
+        }
         if score.succeeded && self.report.success != Some(true) {
             self.report.success = Some(true);
             self.report.success_tick = truth.succeeded_at();

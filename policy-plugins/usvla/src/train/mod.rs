@@ -60,9 +60,10 @@ pub struct TrainSample {
 }
 
 impl TrainSample {
-    /// A sample from a recorded observation: the task and state (in the policy's convention)
-    /// written into the prompt, already prepared images, and the chunk of recorded actions
-    /// that starts at the observation (up to `chunk_length` rows; fewer at an episode's end).
+    /// A sample from a recorded observation: the task and network state
+    /// ([`Preprocessor::state`]) written into the prompt, already prepared images, and the
+    /// chunk of recorded actions that starts at the observation (up to `chunk_length` rows;
+    /// fewer at an episode's end).
     pub fn new(
         preprocessor: &Preprocessor,
         task: &str,
@@ -72,7 +73,7 @@ impl TrainSample {
     ) -> Result<Self, NetError> {
         let (tokens, token_valid) = preprocessor.prompt(task, state)?;
         let (images, image_valid, ultrasound) = images;
-        let (actions, action_valid) = preprocessor.action_target(actions)?;
+        let (actions, action_valid) = preprocessor.action_target(actions, state)?;
         Ok(Self {
             inputs: NetInputs {
                 images,
