@@ -55,7 +55,11 @@ fn camera_only(task: TaskId) -> CameraOnly {
     let first = targets[0].rotation.coords;
     let sum = targets.iter().fold(nalgebra::Vector4::zeros(), |acc, t| {
         let q = t.rotation.coords;
-        if q.dot(&first) < 0.0 { acc - q } else { acc + q }
+        if q.dot(&first) < 0.0 {
+            acc - q
+        } else {
+            acc + q
+        }
     });
     let mean = UnitQuaternion::from_quaternion(Quaternion::from_vector(sum));
     let (mut position_sq, mut angle_sq, mut within) = (0.0, 0.0, 0);

@@ -67,7 +67,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::NetError;
-use crate::config::NetConfig;
+use crate::config::{NetConfig, SamplingConfig};
 use crate::nn::{Init, Source};
 
 /// File names inside a checkpoint directory.
@@ -358,15 +358,14 @@ pub fn write_with_manifest(
 
 /// Copies the checkpoint in `src` to a new directory `dst` without the files named in
 /// `leave_out` (a training checkpoint's optimiser state, for shipping), every file checked
-/// against `src`'s manifest first and `dst` given its own. With `noise_scale`, the copy's
-/// `config.json` samples with that starting noise ([`NetConfig::noise_scale`]); nothing else
-/// of the network can change. Refuses an existing `dst` and any attempt to leave out a file
-/// inference needs.
+/// against `src`'s manifest first and `dst` given its own. With `sampling`, the copy's
+/// `config.json` samples that way ([`SamplingConfig`]); nothing else of the network can
+/// change. Refuses an existing `dst` and any attempt to leave out a file inference needs.
 pub fn export(
     src: &Path,
     dst: &Path,
     leave_out: &[&str],
-    noise_scale: Option<f64>,
+    sampling: Option<SamplingConfig>,
 ) -> Result<Manifest, NetError> {
     if let Some(needed) = leave_out
         .iter()
@@ -387,13 +386,13 @@ pub fn export(
         .into_iter()
         .filter(|(name, _)| !leave_out.contains(&name.as_str()))
         .collect();
-    if let Some(scale) = noise_scale {
+    if let Some(sampling) = sampling {
         for (name, bytes) in &mut kept {
             if name == CONFIG_FILE {
                 let text = std::str::from_utf8(bytes)
                     .map_err(|_| NetError::Checkpoint(format!("{CONFIG_FILE} is not UTF-8")))?;
                 let mut config = NetConfig::from_json(text)?;
-                config.noise_scale = scale;
+                config.sampling = sampling;
                 config.validate()?;
                 *bytes = config.to_json().into_bytes();
             }

@@ -136,15 +136,33 @@ pub struct NetConfig {
     pub action_frame: ActionFrame,
     /// Flow-matching Euler steps.
     pub num_steps: usize,
-    /// Scale of the starting noise of sampling, in [0, 1]: 1 samples as trained, smaller
-    /// values start nearer the origin and so nearer the most likely chunk (0: the same chunk
-    /// for the same observation every time).
-    #[serde(default = "unit_noise_scale")]
-    pub noise_scale: f64,
+    /// How a chunk is sampled (inference only; training never reads it).
+    #[serde(default)]
+    pub sampling: SamplingConfig,
 }
 
-fn unit_noise_scale() -> f64 {
-    1.0
+/// How the policy samples a chunk from the trained network.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SamplingConfig {
+    /// Scale of the starting noise, in [0, 1]: 1 samples as trained, smaller values start
+    /// nearer the origin and so nearer the most likely chunk (0: the same chunk for the same
+    /// observation every time).
+    pub noise_scale: f64,
+    /// Low-pass of a sampled chunk: each action value's rows projected onto the first this
+    /// many cosine (DCT-II) components over the chunk, the slowest motions; 0 keeps the chunk
+    /// as sampled. A demonstrator's chunk is smooth, so what the projection removes is the
+    /// row-to-row scatter of an imperfect sample.
+    pub low_pass_components: usize,
+}
+
+impl Default for SamplingConfig {
+    fn default() -> Self {
+        Self {
+            noise_scale: 1.0,
+            low_pass_components: 0,
+        }
+    }
 }
 
 fn field(ok: bool, what: &str) -> Result<(), NetError> {
@@ -208,7 +226,7 @@ impl NetConfig {
             force_in_state: false,
             action_frame: ActionFrame::Absolute,
             num_steps: 10,
-            noise_scale: 1.0,
+            sampling: SamplingConfig::default(),
         }
     }
 
@@ -264,7 +282,7 @@ impl NetConfig {
             force_in_state: false,
             action_frame: ActionFrame::Absolute,
             num_steps: 10,
-            noise_scale: 1.0,
+            sampling: SamplingConfig::default(),
         }
     }
 
@@ -415,8 +433,12 @@ impl NetConfig {
         )?;
         field(self.num_cameras <= 8, "num_cameras must be at most 8")?;
         field(
-            (0.0..=1.0).contains(&self.noise_scale),
-            "noise_scale must be between 0 and 1",
+            (0.0..=1.0).contains(&self.sampling.noise_scale),
+            "sampling.noise_scale must be between 0 and 1",
+        )?;
+        field(
+            self.sampling.low_pass_components <= self.chunk_length,
+            "sampling.low_pass_components must be at most chunk_length",
         )?;
         field(
             self.vision

@@ -122,11 +122,11 @@ impl UsvlaPolicy {
     }
 
     /// Draws `[chunk, max_action_dim]` normal noise of standard deviation
-    /// [`NetConfig::noise_scale`] from the policy's stream.
+    /// [`crate::config::SamplingConfig::noise_scale`] from the policy's stream.
     pub fn draw_noise(&mut self) -> Result<Tensor, NetError> {
         let c = self.net.config();
         let n = c.chunk_length * c.max_action_dim;
-        let scale = c.noise_scale as f32;
+        let scale = c.sampling.noise_scale as f32;
         let values: Vec<f32> = (0..n)
             .map(|_| {
                 let z: f32 = StandardNormal.sample(&mut self.rng);
@@ -165,15 +165,55 @@ impl UsvlaPolicy {
         let x = self.net.sample_actions(&inputs, noise, true)?;
         let rows: Vec<Vec<f32>> = x.to_dtype(DType::F32)?.to_vec2()?;
         let stats = self.preprocessor.stats().actions()?;
-        let dim = self.net.config().action_dim;
-        Ok(rows
+        let c = self.net.config();
+        let mut actions: Vec<Vec<f64>> = rows
             .iter()
             .map(|r| {
-                let row: Vec<f64> = r[..dim].iter().map(|&v| f64::from(v)).collect();
+                let row: Vec<f64> = r[..c.action_dim].iter().map(|&v| f64::from(v)).collect();
                 self.preprocessor
                     .from_network_frame(&stats.unnormalize(&row), &state)
             })
-            .collect())
+            .collect();
+        if c.sampling.low_pass_components > 0 {
+            low_pass(&mut actions, c.sampling.low_pass_components);
+        }
+        Ok(actions)
+    }
+}
+
+/// Projects each column of `rows` onto its first `components` orthonormal DCT-II basis
+/// vectors over the rows, `phi_j(k) = s_j cos(pi j (k + 1/2) / n)` with `s_0 = sqrt(1/n)`
+/// and `s_j = sqrt(2/n)`: the least-squares fit by the slowest cosines. The constant is the
+/// first of them, so a still chunk stays still; `components >= n` changes nothing but rounding.
+/// The basis is even about both ends, so a ramp is not pulled towards a wrap-around.
+pub fn low_pass(rows: &mut [Vec<f64>], components: usize) {
+    let n = rows.len();
+    let Some(width) = rows.first().map(Vec::len) else {
+        return;
+    };
+    let basis: Vec<Vec<f64>> = (0..components.min(n))
+        .map(|j| {
+            let s = if j == 0 {
+                (1.0 / n as f64).sqrt()
+            } else {
+                (2.0 / n as f64).sqrt()
+            };
+            (0..n)
+                .map(|k| s * (std::f64::consts::PI * j as f64 * (k as f64 + 0.5) / n as f64).cos())
+                .collect()
+        })
+        .collect();
+    for d in 0..width {
+        let column: Vec<f64> = rows.iter().map(|r| r[d]).collect();
+        let mut fitted = vec![0.0; n];
+        for phi in &basis {
+            let coefficient: f64 = phi.iter().zip(&column).map(|(p, x)| p * x).sum();
+            fitted
+                .iter_mut()
+                .zip(phi)
+                .for_each(|(f, p)| *f += coefficient * p);
+        }
+        rows.iter_mut().zip(fitted).for_each(|(r, f)| r[d] = f);
     }
 }
 
@@ -215,5 +255,40 @@ impl Policy for UsvlaPolicy {
             convention: self.info().convention,
             actions,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_low_pass_keeps_slow_motion_and_removes_row_to_row_scatter() {
+        // A still column stays still and a cosine of the kept band survives; a 1 mm scatter
+        // along the fastest cosine, which alternates in sign from row to row, is orthogonal to
+        // every kept component and so removed, up to rounding.
+        let n = 50;
+        let cosine = |j: usize, k: usize| {
+            (std::f64::consts::PI * j as f64 * (k as f64 + 0.5) / n as f64).cos()
+        };
+        let mut rows: Vec<Vec<f64>> = (0..n)
+            .map(|k| vec![0.3, 0.1 * cosine(2, k), 0.2 + 1e-3 * cosine(n - 1, k)])
+            .collect();
+        let kept = rows.clone();
+        low_pass(&mut rows, 8);
+        for (k, (r, original)) in rows.iter().zip(&kept).enumerate() {
+            assert!((r[0] - 0.3).abs() < 1e-12, "{k}");
+            assert!((r[1] - original[1]).abs() < 1e-12, "{k}");
+            assert!((r[2] - 0.2).abs() < 1e-12, "{k}: {}", r[2]);
+            assert!(k % 2 == 1 || original[2] > 0.2, "the scatter alternates");
+        }
+        // Every component kept: the same rows.
+        let mut all = kept.clone();
+        low_pass(&mut all, n);
+        for (r, original) in all.iter().zip(&kept) {
+            for (a, b) in r.iter().zip(original) {
+                assert!((a - b).abs() < 1e-12);
+            }
+        }
     }
 }

@@ -8,6 +8,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use usvla_net::checkpoint::{CheckpointFiles, export, safetensors_bytes};
+use usvla_net::config::SamplingConfig;
 use usvla_net::model::NetInputs;
 use usvla_net::nn::{Init, WEIGHT};
 use usvla_net::norm::NormStats;
@@ -321,11 +322,16 @@ fn a_resumed_run_takes_the_steps_of_an_unbroken_one() {
         "an existing directory is refused"
     );
     assert!(export(&dir, &temp_dir("x"), &["model.safetensors"], None).is_err());
-    // Exported to sample from zero noise: the same weights, every draw of noise zero.
+    // Exported to sample from zero noise, low-passed: the same weights, every draw of noise
+    // zero.
     let modal = temp_dir("modal");
-    export(&dir, &modal, &[], Some(0.0)).unwrap();
+    let sampling = SamplingConfig {
+        noise_scale: 0.0,
+        low_pass_components: 2,
+    };
+    export(&dir, &modal, &[], Some(sampling)).unwrap();
     let mut modal_policy = UsvlaPolicy::load(&modal, &Device::Cpu, DType::F32).unwrap();
-    assert_eq!(modal_policy.net().config().noise_scale, 0.0);
+    assert_eq!(modal_policy.net().config().sampling, sampling);
     let noise: Vec<f32> = modal_policy
         .draw_noise()
         .unwrap()
@@ -338,10 +344,22 @@ fn a_resumed_run_takes_the_steps_of_an_unbroken_one() {
         observe(modal_policy.net(), &batch[0]),
         observe(&broken.network().unwrap(), &batch[0])
     );
-    let err = export(&dir, &temp_dir("loud"), &[], Some(1.5))
-        .unwrap_err()
-        .to_string();
-    assert!(err.contains("noise_scale"), "{err}");
+    for refused in [
+        SamplingConfig {
+            noise_scale: 1.5,
+            ..sampling
+        },
+        SamplingConfig {
+            low_pass_components: c.chunk_length + 1,
+            ..sampling
+        },
+    ] {
+        let err = export(&dir, &temp_dir("refused"), &[], Some(refused))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("sampling."), "{err}");
+        assert!(!temp_dir("refused").exists());
+    }
     let _ = std::fs::remove_dir_all(&modal);
     let _ = std::fs::remove_dir_all(&shipped);
     let _ = std::fs::remove_dir_all(&dir);
