@@ -92,8 +92,8 @@ pub enum Variant {
 /// Everything one `usvla train` run needs.
 #[derive(Clone, Debug)]
 pub struct TrainPlan {
-    /// The LeRobot dataset directory.
-    pub dataset: PathBuf,
+    /// The LeRobot dataset directories, read in this order (at least one).
+    pub datasets: Vec<PathBuf>,
     /// Network size.
     pub config: NetConfig,
     /// Inputs used.
@@ -154,8 +154,17 @@ pub struct TrainReport {
     pub first_and_last_loss: Option<(f64, f64)>,
     /// Samples per second.
     pub samples_per_s: f64,
-    /// SHA-256 over the dataset's files.
-    pub dataset_sha256: String,
+    /// Each dataset and the SHA-256 over its files ([`dataset_sha256`]), in the plan's order.
+    pub datasets: Vec<DatasetUsed>,
+}
+
+/// A dataset a checkpoint was trained on.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct DatasetUsed {
+    /// Its directory.
+    pub path: String,
+    /// [`dataset_sha256`] of it.
+    pub sha256: String,
 }
 
 /// One episode's poses in the policy's convention.
@@ -194,17 +203,31 @@ fn pose_rpy(values: &[f32]) -> Result<Vec<f64>, String> {
     Ok([&v[..3], &rpy[..]].concat())
 }
 
-/// Reads every episode; prepares the images of every `stride`-th frame with `images_only`.
+/// Reads every episode of every dataset, in order; prepares the images of every `stride`-th
+/// frame with `images_only`.
 fn read_episodes(
     plan: &TrainPlan,
     images_only: &Preprocessor,
 ) -> Result<Vec<EpisodeRows>, TrainError> {
+    let mut all = Vec::new();
+    for dataset in &plan.datasets {
+        all.extend(read_dataset(plan, dataset, images_only)?);
+    }
+    Ok(all)
+}
+
+/// The episodes of one dataset, in `episode_index` order.
+fn read_dataset(
+    plan: &TrainPlan,
+    dataset: &Path,
+    images_only: &Preprocessor,
+) -> Result<Vec<EpisodeRows>, TrainError> {
     let mut episodes: BTreeMap<u64, EpisodeRows> = BTreeMap::new();
     let bad = |reason: String| TrainError::Dataset {
-        path: plan.dataset.clone(),
+        path: dataset.to_path_buf(),
         reason,
     };
-    read_frames::<TrainError>(&plan.dataset, |frame: Frame<'_>| {
+    read_frames::<TrainError>(dataset, |frame: Frame<'_>| {
         let at = |what: &str| {
             bad(format!(
                 "episode {} frame {}: {what}",
@@ -381,8 +404,7 @@ fn samples(
 #[derive(serde::Serialize)]
 struct Provenance<'a> {
     command: &'a str,
-    dataset: String,
-    dataset_sha256: &'a str,
+    datasets: &'a [DatasetUsed],
     seed: u64,
     variant: Variant,
     steps_taken: u64,
@@ -493,7 +515,7 @@ fn write_checkpoint(
     std::fs::rename(&partial, &plan.out).map_err(io(&plan.out))
 }
 
-/// Runs the plan: reads the dataset, trains to `plan.steps` (from the checkpoint in `out`
+/// Runs the plan: reads the datasets, trains to `plan.steps` (from the checkpoint in `out`
 /// with `resume`), writes a checkpoint every `checkpoint_every` steps and at the end.
 pub fn train(
     plan: &TrainPlan,
@@ -504,6 +526,9 @@ pub fn train(
         return Err(TrainError::Plan(
             "--batch, --frame-stride, --checkpoint-every and --workers must be at least 1".into(),
         ));
+    }
+    if plan.datasets.is_empty() {
+        return Err(TrainError::Plan("at least one --dataset is needed".into()));
     }
     let (state_dim, action_dim) = (plan.config.state_dim, plan.config.action_dim);
     if state_dim > POSE_VALUES || action_dim != POSE_VALUES {
@@ -548,7 +573,16 @@ pub fn train(
         };
         Trainer::new(&plan.config, settings, &device, DType::F32)?
     };
-    let dataset_sha256 = dataset_sha256(&plan.dataset)?;
+    let datasets = plan
+        .datasets
+        .iter()
+        .map(|path| {
+            Ok(DatasetUsed {
+                path: path.display().to_string(),
+                sha256: dataset_sha256(path)?,
+            })
+        })
+        .collect::<Result<Vec<_>, TrainError>>()?;
     let (samples, stats, episodes) = samples(plan, &device)?;
     if samples.is_empty() {
         return Err(TrainError::Plan(
@@ -562,8 +596,7 @@ pub fn train(
     let mut first_and_last = None::<(f64, f64)>;
     let provenance = |trainer: &Trainer| Provenance {
         command: &plan.command,
-        dataset: plan.dataset.display().to_string(),
-        dataset_sha256: &dataset_sha256,
+        datasets: &datasets,
         seed: plan.seed,
         variant: plan.variant,
         steps_taken: trainer.steps_taken(),
@@ -614,7 +647,7 @@ pub fn train(
         first_and_last_loss: first_and_last,
         samples_per_s: (steps_run as usize * plan.batch) as f64
             / started.elapsed().as_secs_f64().max(1e-9),
-        dataset_sha256,
+        datasets,
     })
 }
 
@@ -653,7 +686,7 @@ mod tests {
         let mut config = NetConfig::micro();
         config.action_dim = 3;
         let plan = TrainPlan {
-            dataset: PathBuf::from("/nonexistent"),
+            datasets: vec![PathBuf::from("/nonexistent")],
             config,
             variant: Variant::Full,
             out: PathBuf::from("/nonexistent-out"),

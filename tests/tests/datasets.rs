@@ -12,6 +12,7 @@ use supervisor::recording::{RecordPlan, record};
 use supervisor::training::{TrainPlan, Variant, train};
 use system_tests::{builtin, scratch};
 use usvla_net::candle_core::{DType, Device};
+use usvla_net::config::ActionFrame;
 use usvla_net::{NetConfig, UsvlaPolicy};
 
 fn plan(out: PathBuf, keep_logs: Option<PathBuf>) -> RecordPlan {
@@ -260,10 +261,19 @@ fn a_perturbed_demonstration_still_reaches_the_view_and_records_the_experts_own_
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-fn train_plan(dataset: &Path, out: PathBuf, steps: u64, resume: bool) -> TrainPlan {
+/// The smallest network, seeing the force and measuring its actions from the state as the
+/// `small` one does.
+fn force_seeing_micro() -> NetConfig {
+    let mut config = NetConfig::micro();
+    config.force_in_state = true;
+    config.action_frame = ActionFrame::RelativeToState;
+    config
+}
+
+fn train_plan(datasets: &[&Path], out: PathBuf, steps: u64, resume: bool) -> TrainPlan {
     TrainPlan {
-        dataset: dataset.to_path_buf(),
-        config: NetConfig::micro(),
+        datasets: datasets.iter().map(|d| d.to_path_buf()).collect(),
+        config: force_seeing_micro(),
         variant: Variant::Full,
         out,
         steps,
@@ -288,20 +298,40 @@ fn a_recorded_demonstration_trains_a_policy_that_loads_and_a_resumed_run_is_the_
     assert_eq!(recorded.episodes, 1, "{:?}", recorded.dropped);
 
     let unbroken = dir.join("unbroken");
-    let report = train(&train_plan(&demos, unbroken.clone(), 4, false), &mut |_| {}).unwrap();
+    let report = train(
+        &train_plan(&[&demos], unbroken.clone(), 4, false),
+        &mut |_| {},
+    )
+    .unwrap();
     assert_eq!(report.steps_run, 4);
     assert_eq!(report.samples as u64, recorded.frames.div_ceil(5));
+    // Two datasets are read one after the other (here the same one twice).
+    let twice = train(
+        &train_plan(&[&demos, &demos], dir.join("twice"), 1, false),
+        &mut |_| {},
+    )
+    .unwrap();
+    assert_eq!(twice.samples, 2 * report.samples);
+    assert_eq!(twice.datasets.len(), 2);
+    assert_eq!(twice.datasets[0], twice.datasets[1]);
     let (first, last) = report.first_and_last_loss.unwrap();
     assert!(first.is_finite() && last.is_finite());
 
     // Two steps, then two more from the checkpoint: the same weights and loss log, bit for bit.
     let broken = dir.join("broken");
-    train(&train_plan(&demos, broken.clone(), 2, false), &mut |_| {}).unwrap();
-    let refused = train(&train_plan(&demos, broken.clone(), 4, false), &mut |_| {})
-        .unwrap_err()
-        .to_string();
+    train(
+        &train_plan(&[&demos], broken.clone(), 2, false),
+        &mut |_| {},
+    )
+    .unwrap();
+    let refused = train(
+        &train_plan(&[&demos], broken.clone(), 4, false),
+        &mut |_| {},
+    )
+    .unwrap_err()
+    .to_string();
     assert!(refused.contains("--resume"), "{refused}");
-    let resumed = train(&train_plan(&demos, broken.clone(), 4, true), &mut |_| {}).unwrap();
+    let resumed = train(&train_plan(&[&demos], broken.clone(), 4, true), &mut |_| {}).unwrap();
     assert_eq!(resumed.steps_run, 2);
     for file in ["model.safetensors", "optimizer.safetensors", "loss.csv"] {
         assert!(
@@ -313,7 +343,10 @@ fn a_recorded_demonstration_trains_a_policy_that_loads_and_a_resumed_run_is_the_
     assert!(unbroken.join("loss.png").is_file());
     let provenance: serde_json::Value =
         serde_json::from_slice(&std::fs::read(unbroken.join("training.json")).unwrap()).unwrap();
-    assert_eq!(provenance["dataset_sha256"], report.dataset_sha256.as_str());
+    assert_eq!(
+        provenance["datasets"][0]["sha256"],
+        report.datasets[0].sha256.as_str()
+    );
     assert_eq!(provenance["steps_taken"], 4);
 
     // The probe points down, so the roll sits near +-pi: its quantiles span the
@@ -321,11 +354,23 @@ fn a_recorded_demonstration_trains_a_policy_that_loads_and_a_resumed_run_is_the_
     // `training::tests::quantiles_interpolate_and_angles_are_centred_on_their_circular_mean`).
     let stats: serde_json::Value =
         serde_json::from_slice(&std::fs::read(unbroken.join("norm_stats.json")).unwrap()).unwrap();
-    for key in ["state", "actions"] {
-        let s = &stats["norm_stats"][key];
-        let span = s["q99"][3].as_f64().unwrap() - s["q01"][3].as_f64().unwrap();
-        assert!((0.0..1.0).contains(&span), "{key} roll spans {span} rad");
+    let state = &stats["norm_stats"]["state"];
+    let span = state["q99"][3].as_f64().unwrap() - state["q01"][3].as_f64().unwrap();
+    assert!(
+        (0.0..1.0).contains(&span),
+        "the state's roll spans {span} rad"
+    );
+    // The actions are measured from the state: their roll differences stay within the few
+    // degrees a chunk turns, around zero, and never near a whole turn.
+    let actions = &stats["norm_stats"]["actions"];
+    for q in ["q01", "q99"] {
+        let roll = actions[q][3].as_f64().unwrap();
+        assert!(roll.abs() < 0.5, "the actions' roll {q} is {roll} rad");
     }
+    // The seventh state value is the recorded axial force; the episode succeeded, so it held
+    // scanning force (5-10 N) for at least a second, more than 1 % of its frames.
+    let force_q99 = state["q99"][6].as_f64().unwrap();
+    assert!((5.0..=25.0).contains(&force_q99), "force q99 {force_q99} N");
 
     // The checkpoint is a policy: the first recorded observation gives a finite chunk.
     let mut policy = UsvlaPolicy::load(&unbroken, &Device::Cpu, DType::F32).unwrap();

@@ -21,9 +21,10 @@ pub enum VariantArg {
 /// Options of `usvla train`.
 #[derive(Args)]
 pub struct TrainArgs {
-    /// The LeRobot v3.0 dataset directory (`usvla record --out`).
-    #[arg(long)]
-    pub dataset: PathBuf,
+    /// A LeRobot v3.0 dataset directory (`usvla record --out`); repeat to train on several,
+    /// read in the order given.
+    #[arg(long, required = true)]
+    pub dataset: Vec<PathBuf>,
     /// Network preset: small (trains on a CPU), tiny (tests) or full.
     #[arg(long, default_value = "small")]
     pub config: String,
@@ -88,7 +89,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<ExitCode> {
         return Ok(code);
     }
     let plan = TrainPlan {
-        dataset: args.dataset.clone(),
+        datasets: args.dataset.clone(),
         config: NetConfig::preset(&args.config)?,
         variant: match args.variant {
             VariantArg::Full => Variant::Full,
@@ -128,7 +129,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<ExitCode> {
         "first_loss": report.first_and_last_loss.map(|l| l.0),
         "last_loss": report.first_and_last_loss.map(|l| l.1),
         "samples_per_s": report.samples_per_s,
-        "dataset_sha256": report.dataset_sha256,
+        "datasets": report.datasets,
     }))?;
     Ok(ExitCode::SUCCESS)
 }
