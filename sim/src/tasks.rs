@@ -92,6 +92,13 @@ pub struct SuccessCriteria {
     pub hold_ticks: u32,
 }
 
+impl SuccessCriteria {
+    /// Whether an axial force lies in the scanning band.
+    pub fn at_scanning_force(&self, axial_force_n: f64) -> bool {
+        (self.force_band_n.0..=self.force_band_n.1).contains(&axial_force_n)
+    }
+}
+
 impl Default for SuccessCriteria {
     fn default() -> Self {
         Self {
@@ -323,8 +330,7 @@ impl SuccessTracker {
         let c = &self.criteria;
         error.position_m() <= c.position_tolerance_m
             && error.angle_rad <= c.angle_tolerance_rad
-            && axial_force_n >= c.force_band_n.0
-            && axial_force_n <= c.force_band_n.1
+            && c.at_scanning_force(axial_force_n)
     }
 
     /// Feeds one tick; returns whether the task has succeeded (now or before).

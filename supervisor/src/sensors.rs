@@ -215,14 +215,16 @@ impl GroundTruth {
         let succeeded = self
             .tracker
             .update(tick - first, &error, contact.axial_force_n);
-        let band = self.tracker.criteria.force_band_n;
         Score {
             succeeded,
             plane_distance_m: error.position_m(),
             plane_angle_rad: error.angle_rad,
             axial_force_n: contact.axial_force_n,
             tolerance_multiple: self.tracker.tolerance_multiple(&error),
-            at_scanning_force: (band.0..=band.1).contains(&contact.axial_force_n),
+            at_scanning_force: self
+                .tracker
+                .criteria
+                .at_scanning_force(contact.axial_force_n),
         }
     }
 

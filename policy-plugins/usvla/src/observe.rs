@@ -194,7 +194,8 @@ impl Preprocessor {
     }
 
     /// The inverse of [`Preprocessor::to_network_frame`]: an unnormalised network row back in
-    /// the policy's convention (angles within half a turn of the state's).
+    /// the policy's convention (each angle the state's plus the difference, so the same
+    /// rotation as the recorded row, unwrapped next to the state).
     pub fn from_network_frame(&self, row: &[f64], state: &[f64]) -> Vec<f64> {
         match self.config.action_frame {
             ActionFrame::Absolute => row.to_vec(),
