@@ -56,6 +56,11 @@ impl Summary {
         self.quantiles[0]
     }
 
+    /// The median (the 50 % quantile).
+    pub fn q50(&self) -> f64 {
+        self.quantiles[2]
+    }
+
     /// The 99 % quantile.
     pub fn q99(&self) -> f64 {
         self.quantiles[4]

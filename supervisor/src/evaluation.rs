@@ -299,13 +299,7 @@ fn top_constraint(trials: &[&TrialResult]) -> Option<(String, f64)> {
 
 /// The median of `values` (the mean of the middle two for an even count); none when empty.
 fn median(mut values: Vec<f64>) -> Option<f64> {
-    values.sort_by(f64::total_cmp);
-    let n = values.len();
-    match n {
-        0 => None,
-        _ if n % 2 == 1 => Some(values[n / 2]),
-        _ => Some(0.5 * (values[n / 2 - 1] + values[n / 2])),
-    }
+    lerobot_dataset::summarize(&mut values).map(|s| s.q50())
 }
 
 /// Aggregates per task, in task order.

@@ -356,16 +356,38 @@ pub fn write_with_manifest(
     Ok(manifest)
 }
 
+/// Sampling settings an export changes ([`SamplingConfig`]); each one left `None` stays as
+/// the source has it.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct SamplingChange {
+    /// A new [`SamplingConfig::noise_scale`].
+    pub noise_scale: Option<f64>,
+    /// A new [`SamplingConfig::low_pass_components`].
+    pub low_pass_components: Option<usize>,
+}
+
+impl SamplingChange {
+    /// `sampling` with the given settings replaced.
+    pub fn applied_to(&self, sampling: SamplingConfig) -> SamplingConfig {
+        SamplingConfig {
+            noise_scale: self.noise_scale.unwrap_or(sampling.noise_scale),
+            low_pass_components: self
+                .low_pass_components
+                .unwrap_or(sampling.low_pass_components),
+        }
+    }
+}
+
 /// Copies the checkpoint in `src` to a new directory `dst` without the files named in
 /// `leave_out` (a training checkpoint's optimiser state, for shipping), every file checked
-/// against `src`'s manifest first and `dst` given its own. With `sampling`, the copy's
-/// `config.json` samples that way ([`SamplingConfig`]); nothing else of the network can
+/// against `src`'s manifest first and `dst` given its own. A `sampling` that changes
+/// something rewrites the copy's `config.json` with it; nothing else of the network can
 /// change. Refuses an existing `dst` and any attempt to leave out a file inference needs.
 pub fn export(
     src: &Path,
     dst: &Path,
     leave_out: &[&str],
-    sampling: Option<SamplingConfig>,
+    sampling: SamplingChange,
 ) -> Result<Manifest, NetError> {
     if let Some(needed) = leave_out
         .iter()
@@ -386,13 +408,13 @@ pub fn export(
         .into_iter()
         .filter(|(name, _)| !leave_out.contains(&name.as_str()))
         .collect();
-    if let Some(sampling) = sampling {
+    if sampling != SamplingChange::default() {
         for (name, bytes) in &mut kept {
             if name == CONFIG_FILE {
                 let text = std::str::from_utf8(bytes)
                     .map_err(|_| NetError::Checkpoint(format!("{CONFIG_FILE} is not UTF-8")))?;
                 let mut config = NetConfig::from_json(text)?;
-                config.sampling = sampling;
+                config.sampling = sampling.applied_to(config.sampling);
                 config.validate()?;
                 *bytes = config.to_json().into_bytes();
             }

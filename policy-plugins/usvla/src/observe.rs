@@ -89,8 +89,12 @@ impl Preprocessor {
     /// Preprocesses an observation: the normalised state ([`Preprocessor::state`]) written
     /// into the prompt ([`Preprocessor::prompt`]) and the images ([`Preprocessor::images`]).
     pub fn prepare(&self, observation: &Observation) -> Result<NetInputs, NetError> {
-        let state = self.state(observation)?;
-        let (tokens, token_valid) = self.prompt(&observation.prompt, &state)?;
+        self.inputs(observation, &self.state(observation)?)
+    }
+
+    /// [`Preprocessor::prepare`] with the network state already taken from the observation.
+    pub fn inputs(&self, observation: &Observation, state: &[f64]) -> Result<NetInputs, NetError> {
+        let (tokens, token_valid) = self.prompt(&observation.prompt, state)?;
         let (images, image_valid, ultrasound) = self.images(observation)?;
         Ok(NetInputs {
             images,

@@ -161,7 +161,7 @@ impl UsvlaPolicy {
 
     fn run(&self, observation: &Observation, noise: &Tensor) -> Result<Vec<Vec<f64>>, NetError> {
         let state = self.preprocessor.state(observation)?;
-        let inputs = self.prepare(observation)?;
+        let inputs = self.preprocessor.inputs(observation, &state)?;
         let x = self.net.sample_actions(&inputs, noise, true)?;
         let rows: Vec<Vec<f32>> = x.to_dtype(DType::F32)?.to_vec2()?;
         let stats = self.preprocessor.stats().actions()?;

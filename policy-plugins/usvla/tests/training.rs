@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use candle_core::{DType, Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use usvla_net::checkpoint::{CheckpointFiles, export, safetensors_bytes};
+use usvla_net::checkpoint::{CheckpointFiles, SamplingChange, export, safetensors_bytes};
 use usvla_net::config::SamplingConfig;
 use usvla_net::model::NetInputs;
 use usvla_net::nn::{Init, WEIGHT};
@@ -306,7 +306,7 @@ fn a_resumed_run_takes_the_steps_of_an_unbroken_one() {
         &dir,
         &shipped,
         &["optimizer.safetensors", "trainer.json"],
-        None,
+        SamplingChange::default(),
     )
     .unwrap();
     assert!(!shipped.join("optimizer.safetensors").exists());
@@ -318,10 +318,18 @@ fn a_resumed_run_takes_the_steps_of_an_unbroken_one() {
     );
     assert!(Trainer::resume(&shipped, &Device::Cpu, DType::F32).is_err());
     assert!(
-        export(&dir, &shipped, &[], None).is_err(),
+        export(&dir, &shipped, &[], SamplingChange::default()).is_err(),
         "an existing directory is refused"
     );
-    assert!(export(&dir, &temp_dir("x"), &["model.safetensors"], None).is_err());
+    assert!(
+        export(
+            &dir,
+            &temp_dir("x"),
+            &["model.safetensors"],
+            SamplingChange::default()
+        )
+        .is_err()
+    );
     // Exported to sample from zero noise, low-passed: the same weights, every draw of noise
     // zero.
     let modal = temp_dir("modal");
@@ -329,7 +337,11 @@ fn a_resumed_run_takes_the_steps_of_an_unbroken_one() {
         noise_scale: 0.0,
         low_pass_components: 2,
     };
-    export(&dir, &modal, &[], Some(sampling)).unwrap();
+    let change = SamplingChange {
+        noise_scale: Some(sampling.noise_scale),
+        low_pass_components: Some(sampling.low_pass_components),
+    };
+    export(&dir, &modal, &[], change).unwrap();
     let mut modal_policy = UsvlaPolicy::load(&modal, &Device::Cpu, DType::F32).unwrap();
     assert_eq!(modal_policy.net().config().sampling, sampling);
     let noise: Vec<f32> = modal_policy
@@ -345,16 +357,16 @@ fn a_resumed_run_takes_the_steps_of_an_unbroken_one() {
         observe(&broken.network().unwrap(), &batch[0])
     );
     for refused in [
-        SamplingConfig {
-            noise_scale: 1.5,
-            ..sampling
+        SamplingChange {
+            noise_scale: Some(1.5),
+            ..change
         },
-        SamplingConfig {
-            low_pass_components: c.chunk_length + 1,
-            ..sampling
+        SamplingChange {
+            low_pass_components: Some(c.chunk_length + 1),
+            ..change
         },
     ] {
-        let err = export(&dir, &temp_dir("refused"), &[], Some(refused))
+        let err = export(&dir, &temp_dir("refused"), &[], refused)
             .unwrap_err()
             .to_string();
         assert!(err.contains("sampling."), "{err}");

@@ -16,7 +16,7 @@ use clap::{Args, ValueEnum};
 use policy_api::{Observation, Policy};
 use serde_json::json;
 use usvla_net::candle_core::DType;
-use usvla_net::config::SamplingConfig;
+use usvla_net::checkpoint::SamplingChange;
 use usvla_net::nn::{Init, WEIGHT};
 use usvla_net::{InitOptions, NetConfig, UsvlaPolicy, init_checkpoint};
 
@@ -93,21 +93,6 @@ pub struct ExportArgs {
     low_pass: Option<usize>,
 }
 
-/// The sampling an export asks for: the source's, with the given settings replaced (none
-/// when nothing is given, so the source's `config.json` is copied as it is).
-fn sampling(args: &ExportArgs) -> Result<Option<SamplingConfig>> {
-    if args.noise_scale.is_none() && args.low_pass.is_none() {
-        return Ok(None);
-    }
-    let files = usvla_net::checkpoint::CheckpointFiles::read(&args.from)
-        .map_err(|e| anyhow!("{}: {e}", args.from.display()))?;
-    let source = files.config.sampling;
-    Ok(Some(SamplingConfig {
-        noise_scale: args.noise_scale.unwrap_or(source.noise_scale),
-        low_pass_components: args.low_pass.unwrap_or(source.low_pass_components),
-    }))
-}
-
 /// Runs `usvla policy export`: everything but the optimiser's moments and the trainer's
 /// state, each file checked against the source's manifest.
 pub fn export(args: &ExportArgs) -> Result<()> {
@@ -118,7 +103,10 @@ pub fn export(args: &ExportArgs) -> Result<()> {
             usvla_net::train::OPTIMISER_FILE,
             usvla_net::train::TRAINER_FILE,
         ],
-        sampling(args)?,
+        SamplingChange {
+            noise_scale: args.noise_scale,
+            low_pass_components: args.low_pass,
+        },
     )
     .map_err(|e| anyhow!("{e}"))?;
     let bytes: u64 = manifest
