@@ -5,7 +5,9 @@
 //! prefix, time-conditioned through adaptive RMSNorms; 10 Euler steps of flow matching) plus
 //! the ultrasound branch (USFM ViT-B/16 tokens fused into the expert's output through a
 //! cross-attention block), preprocessing, and checkpoint directories whose backbone tensors use
-//! the openpi PyTorch port's names ([`checkpoint`] documents every tensor name).
+//! the openpi PyTorch port's names ([`checkpoint`] documents every tensor name). A
+//! configuration may add the measured axial force to the state and measure actions from the
+//! observed pose ([`config::ActionFrame`]); the policy still emits absolute poses.
 //!
 //! Entry points: [`UsvlaPolicy`] implements [`policy_api::Policy`]; [`init_checkpoint`] writes
 //! a random checkpoint; [`NetConfig::parameter_counts`] sizes a configuration.
