@@ -47,6 +47,12 @@ pub struct ForceLimits {
     /// `face_radius_m |φ|`, so in contact it adds at most the stiffness times that to the
     /// normal force and to the shear, wherever the pressure sits.
     pub face_radius_m: f64,
+    /// Largest Coulomb friction coefficient between the gel-covered skin and the probe face,
+    /// static or sliding. The tangential force the face's friction (or a stuck face's pull on
+    /// the skin) carries is at most this times the pressure on the face, and it can reverse
+    /// within one step when the sliding direction does, so the shear predictions add it before
+    /// and after the step. Lower is looser: measure it for the gel and skin in use.
+    pub friction_max: f64,
 }
 
 impl Default for ForceLimits {
@@ -60,6 +66,7 @@ impl Default for ForceLimits {
             contact_threshold_n: 1.0,
             edge_cop_max_m: 0.009,
             face_radius_m: 0.032,
+            friction_max: 0.3,
         }
     }
 }
@@ -448,7 +455,7 @@ impl Limits {
                 Looser::Above,
             ),
         ];
-        let more: [(&str, f64, f64, Looser); 5] = [
+        let more: [(&str, f64, f64, Looser); 6] = [
             (
                 "force.edge_cop_max_m",
                 self.force.edge_cop_max_m,
@@ -459,6 +466,12 @@ impl Limits {
                 "force.face_radius_m",
                 self.force.face_radius_m,
                 d.force.face_radius_m,
+                Looser::Below,
+            ),
+            (
+                "force.friction_max",
+                self.force.friction_max,
+                d.force.friction_max,
                 Looser::Below,
             ),
             (

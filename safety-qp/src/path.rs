@@ -640,65 +640,77 @@ impl PathBuilder<'_> {
         );
     }
 
-    /// Lateral force in contact, for both stiffness bounds:
-    /// `(F_lat_max - F_hidden, t_j·(F_t - K (lag + x_k)) + (t_j·F_t / F_n) ΔF_n) ∈ SOC` for the
-    /// tangent basis `t_1, t_2`, with `F_hidden` the shear the normal's error bound may hide
-    /// and `ΔF_n = -K n·(lag + x_k)` the normal force's change.
+    /// Lateral force in contact, for both stiffness bounds (the verifier's
+    /// `Checker::lateral_force`): `(F_lat_max - F_hidden - 2 μ |P| - μ_in ΔF_n, t_j·F_t +
+    /// (t_j·F_t / F_n) ΔF_n) ∈ SOC` for the tangent basis `t_1, t_2`, and the same without the
+    /// shear share and with `μ_out` for `μ_in`, with `F_hidden` the shear the normal's error
+    /// bound may hide, `ΔF_n = -K n·(lag + x_k)` the normal force's change and `2 μ |P| + μ_in
+    /// ΔF_n` (pressing in) or `2 μ |P| + μ_out ΔF_n` (releasing) what the face's friction may
+    /// add, `|P|` bounding the pressure on the face ([`Situation`]'s `friction_*`).
     fn add_lateral(&self, problem: &mut ConicProblem, k: usize) {
         let s = self.situation;
         let n = s.normal;
         let position = self.position(k);
-        let lag_tangential = s.lag_m - n * n.dot(&s.lag_m);
         let (t1, t2) = s.tangent_basis();
         for stiffness in [
             self.state.stiffness.lower_n_m,
             self.state.stiffness.upper_n_m,
         ] {
             let k_mm = stiffness / MM;
-            let lateral_now = s.lateral_force_n - lag_tangential * stiffness;
-            let current = Vector3::new(0.0, t1.dot(&lateral_now), t2.dot(&lateral_now)).norm();
-            // The limit less the shear the normal's error may hide (`hidden_shear_n`).
-            // Recovery: an already excessive shear must shrink by half of what the steps can
-            // surely do.
-            let radius = (self.limits.force.lateral_max_n - s.hidden_shear_n)
-                .max(current - 0.5 * k_mm * self.sure_step_mm() * k as f64)
+            // The limit less the shear the normal's error may hide (`hidden_shear_n`) and what
+            // the friction may add by reversing at the present force (`friction_swing_n`).
+            // Recovery, where the measured shear with those is already past the limit (the
+            // verifier's margin before the step): it may grow no further, as the verifier
+            // allows. Releasing the force the friction rides on is the only way to shrink it,
+            // and near the arm's singular angles the joint rows may forbid moving along the
+            // normal, so a strict shrink could leave no step at all.
+            let current = s.lateral_force_n.norm();
+            let radius = (self.limits.force.lateral_max_n - s.hidden_shear_n - s.friction_swing_n)
+                .max(current)
                 - TIGHTEN;
-            // The step this tick executes (k = 1) also turns the probe, and a turn drags the
-            // face across the gel: no point of a face of radius `a` (`force.face_radius_m`)
-            // moves along the skin by more than `a |turn|`, so the shear grows by at most
-            // `K a |turn|` on top of the translation's, with `|turn| <= |φ_lag| + |ψ_1|` from
-            // the measured orientation and `|ψ_1| <= τ`. The cone's radius is then
-            // `R - K a (|φ_lag| + τ)`, affine in `τ`. Later steps keep the translation-only
-            // cone: the tick QP filters each again with its own measured force and turn.
-            // The turn also turns the force, which keeps its direction in the probe's frame:
-            // its tangential part changes by at most `|F| |turn|`.
+            // The step this tick executes (k = 1) also turns the probe: no point of a face of
+            // radius `a` (`force.face_radius_m`) moves in by more than `a |turn|`, which brings
+            // at most `K a |turn|` of shear share (the share is at most `tan θ_max = 1`) and
+            // `μ_in K a |turn|` of friction, with `|turn| <= |φ_lag| + |ψ_1|` from the measured
+            // orientation and `|ψ_1| <= τ`; and the force, which keeps its direction in the
+            // probe's frame, turns with it: its tangential part changes by at most `|F| |turn|`.
+            // The cone's radius is then `R - (K a (1 + μ_in) + |F|) (|φ_lag| + τ)`, affine in
+            // `τ`. Later steps keep the translation-only cone: the tick QP filters each again
+            // with its own measured force and turn.
             let radius_row = if k == 1 {
-                let n_per_rad = stiffness * self.limits.force.face_radius_m + s.force_magnitude_n;
+                let n_per_rad =
+                    stiffness * self.limits.force.face_radius_m * (1.0 + s.friction_per_pressed_n)
+                        + s.force_magnitude_n;
                 Affine::constant(radius - n_per_rad * s.lag_turn_rad.norm())
                     .plus_term(col_turn_bound(self.references.len()), -n_per_rad / MM)
             } else {
                 Affine::constant(radius)
             };
-            // Component along `t`: `t·(F_t - K (lag_t + x_t)) + (t·F_t / F_n) ΔF_n` with the
-            // normal force's change `ΔF_n = -K n·(lag + x)`: pressing in brings the shear
-            // share of the force with it (`shear_per_normal_n`). Pulling out brings none
-            // back: a face that sticks keeps its elastic shear whatever the normal force (it
-            // falls with the normal force only while the face slips, which the state does
-            // not show). The prediction is therefore `share · max(ΔF_n, 0)`, the larger of
-            // the cone with the share and the cone without it, so both are rows; the second
-            // is the same cone where no shear is measured.
-            let shares = if s.shear_per_normal_n == Vector3::zeros() {
-                vec![Vector3::zeros()]
-            } else {
-                vec![s.shear_per_normal_n, Vector3::zeros()]
+            // Component along `t`: `t·F_t + (t·F_t / F_n) ΔF_n` with the normal force's change
+            // `ΔF_n = -K n·(lag + x)`: pressing in brings the shear share of the force with it
+            // (`shear_per_normal_n`), and the friction may carry `μ_in ΔF_n` more (the radius
+            // less `μ_in ΔF_n`); releasing, it surely carries `μ_out |ΔF_n|` less, and the
+            // share stays. The prediction is for `max(ΔF_n, 0)` in the share, the larger of the
+            // cone that presses in and the cone that releases, so both are rows.
+            // `less_friction_change` is `-μ ΔF_n` for either friction slope.
+            let less_friction_change = |per_normal_n: f64| {
+                Affine::constant(per_normal_n * stiffness * n.dot(&s.lag_m))
+                    .plus(&dot(&(n * (per_normal_n * k_mm)), &position), 1.0)
             };
-            for shear_per_normal_n in shares {
-                let mut rows = vec![radius_row.clone().row()];
+            for (shear_per_normal_n, per_normal_n) in [
+                (s.shear_per_normal_n, s.friction_per_pressed_n),
+                (Vector3::zeros(), s.friction_per_released_n),
+            ] {
+                let radius_row = radius_row
+                    .clone()
+                    .plus(&less_friction_change(per_normal_n), 1.0);
+                let mut rows = vec![radius_row.row()];
                 for t in [t1, t2] {
                     let share = t.dot(&shear_per_normal_n);
-                    let component =
-                        Affine::constant(t.dot(&lateral_now) - share * stiffness * n.dot(&s.lag_m))
-                            .plus(&dot(&((t + n * share) * k_mm), &position), -1.0);
+                    let component = Affine::constant(
+                        t.dot(&s.lateral_force_n) - share * stiffness * n.dot(&s.lag_m),
+                    )
+                    .plus(&dot(&(n * (share * k_mm)), &position), -1.0);
                     rows.push(component.row());
                 }
                 problem.cone(ConstraintKind::LateralForce, k - 1, true, rows);

@@ -45,6 +45,15 @@ pub(crate) struct Situation {
     /// Shear that comes with each newton of normal force, `F_t / max(F_n, threshold)`: the
     /// force keeps its direction in the probe's frame as the tissue is pressed further.
     pub(crate) shear_per_normal_n: Vector3<f64>,
+    /// Most the face's friction can add to the shear within a step at an unchanged pressing
+    /// force, N: `2 μ |P|` for the bound `|P|` on the tissue's pressure on the face (see
+    /// [`Situation::read`]).
+    pub(crate) friction_swing_n: f64,
+    /// Friction the reversal may carry per newton of normal force pressed in, `μ / cos θ_max`
+    /// (see [`Situation::read`]).
+    pub(crate) friction_per_pressed_n: f64,
+    /// Friction the reversal surely loses per newton of normal force released, `μ`.
+    pub(crate) friction_per_released_n: f64,
     /// Most the shear about the true normal can exceed `lateral_force_n`, N: `|F| sin δ` for
     /// the normal's error bound `δ` at the commanded position.
     pub(crate) hidden_shear_n: f64,
@@ -167,6 +176,38 @@ impl Situation {
             }
             _ => 0.0,
         };
+        // Friction. The force on the face is the tissue's pressure `P` along the face normals
+        // plus the friction `f` in the face's plane, and Coulomb's law keeps `|f| <= μ |P|`
+        // (`force.friction_max`) whether the face slides or sticks and stretches the skin:
+        // more would make it slide. The measured shear may hold `μ |P|` of friction one way,
+        // and after a step that slides the other way the friction may hold `μ |P'|` the other
+        // way, so the shear may grow by `μ (|P| + |P'|)` beyond what the pressure alone does
+        // (the twin measures 6 N jumps between ticks at 20 N).
+        // - `|P| <= |F|`, since `P` and `f` are orthogonal. And with the face tilted by `t`
+        //   from the true skin, `P` is `|P| cos t` along the normal and `f` at most `μ |P|
+        //   sin t` against it, so `|P| <= F_n* / (cos t - μ sin t)` for the true normal force
+        //   `F_n* <= F_n + H` (`hidden_normal_force_n`) and `t <= θ_max`, where the
+        //   denominator is positive: a force mostly sideways carries little friction.
+        // - The pressure grows along its own direction: a change `ΔF_n` of its normal part
+        //   changes `|P|` by `ΔF_n / cos t`, at most `ΔF_n / cos θ_max` pressing in and at
+        //   least `|ΔF_n|` releasing. So `|P'| <= |P| + ΔF_n / cos θ_max` for `ΔF_n >= 0` and
+        //   `|P| + ΔF_n` for `ΔF_n < 0` (a negative value means the face lifts off, and then
+        //   no shear is left at all).
+        let mu = limits.force.friction_max;
+        let (sin_max, cos_max) = limits.tilt_max_rad().sin_cos();
+        let pressure_n = {
+            let tilted = cos_max - mu * sin_max;
+            if tilted > 0.0 {
+                force
+                    .norm()
+                    .min((normal_force_n + hidden_normal_force_n).max(0.0) / tilted)
+            } else {
+                force.norm()
+            }
+        };
+        let friction_swing_n = 2.0 * mu * pressure_n;
+        let friction_per_pressed_n = mu / cos_max;
+        let friction_per_released_n = mu;
         let distance_m = query.map(|q| q.distance_m);
         let surface_normal = query.map(|q| q.normal);
         let dt = state.tick_period_s;
@@ -220,6 +261,9 @@ impl Situation {
             lateral_force_n,
             force_magnitude_n: force.norm(),
             shear_per_normal_n,
+            friction_swing_n,
+            friction_per_pressed_n,
+            friction_per_released_n,
             hidden_shear_n,
             hidden_normal_force_n,
             in_contact,

@@ -334,7 +334,10 @@ impl<'a> Checker<'a> {
         if self.skin_within(0.0) {
             margins.push(recovering(
                 LimitKind::LateralForce,
-                f.lateral_max_n - self.s.lateral_force_n.norm() - self.s.hidden_shear_n,
+                f.lateral_max_n
+                    - self.s.lateral_force_n.norm()
+                    - self.s.hidden_shear_n
+                    - self.s.friction_swing_n,
                 min_margin(
                     self.stiffness_ends()
                         .map(|k| f.lateral_max_n - self.lateral_force(k, &displacement, turn_rad)),
@@ -490,28 +493,34 @@ impl<'a> Checker<'a> {
             .unwrap_or(0.0)
     }
 
-    /// Tangential spring with the force's own direction: `F_t' = F_t + (F_t / F_n) max(ΔF_n,
-    /// 0) - k P_t Δp` with `ΔF_n = -k n·Δp` (pressing in brings the force's shear share with
-    /// it, `shear_per_normal_n`; pulling out takes none away, since a face that sticks keeps
-    /// its elastic shear); a turn by `θ` from the measured orientation drags a face of radius
-    /// `a` along the skin by at most `a θ` at any point and turns the force by `θ`, so
-    /// `|F_t'| <= |F_t + (F_t / F_n) max(ΔF_n, 0) - k P_t Δp| + (k a + |F|) θ`, plus the shear
-    /// the normal's error may hide (`hidden_shear_n`). For one step the sign of `ΔF_n` does not
-    /// depend on `k`, so the vector is affine in `k` and the bound convex: its largest value
-    /// over the interval is at one of the ends.
+    /// The shear after a step, Coulomb's law on the face ([`Situation`]): the pressure on the
+    /// face keeps its direction in the probe's frame, so pressing in brings the force's shear
+    /// share with it (`F_t / F_n` per newton, `shear_per_normal_n`), while pulling out takes
+    /// none away; a turn by `θ` from the measured orientation presses no point of a face of
+    /// radius `a` in by more than `a θ` and turns the force by `θ`; and the friction, which
+    /// carries any pull of a face that sticks, is at most `μ` times the pressure before and
+    /// after the step in any direction: `2 μ |P|`, plus `μ / cos θ_max` per newton pressed in
+    /// or less `μ` per newton released. So `|F_t'| <= |F_t + (F_t / F_n) max(ΔF_n, 0)| + (k a
+    /// (1 + μ / cos θ_max) + |F|) θ + 2 μ |P| + friction(ΔF_n)` with `ΔF_n = -k n·Δp`, plus the
+    /// shear the normal's error may hide (`hidden_shear_n`). For one step the sign of `ΔF_n`
+    /// does not depend on `k`, so the bound is a norm of an affine function of `k` plus an
+    /// affine function of `k`, convex: its largest value over the interval is at one of the
+    /// ends.
     fn lateral_force(&self, k: f64, displacement: &Vector3<f64>, turn_rad: f64) -> f64 {
-        let n = &self.s.normal;
-        let tangential = displacement - n * n.dot(displacement);
         // Pressing in brings the shear share of the force with it; pulling out brings none
-        // back, since a face that sticks keeps its elastic shear (NaN stays NaN).
-        let normal_change = -k * n.dot(displacement);
-        let pressed_in = if normal_change < 0.0 {
-            0.0
+        // back (NaN stays NaN).
+        let normal_change = -k * self.s.normal.dot(displacement);
+        let (pressed_in, friction_change) = if normal_change < 0.0 {
+            (0.0, self.s.friction_per_released_n * normal_change)
         } else {
-            normal_change
+            (normal_change, self.s.friction_per_pressed_n * normal_change)
         };
-        (self.s.lateral_force_n + self.s.shear_per_normal_n * pressed_in - tangential * k).norm()
-            + (k * self.limits.force.face_radius_m + self.s.force_magnitude_n) * turn_rad
+        let face_n_per_rad = k * self.limits.force.face_radius_m;
+        (self.s.lateral_force_n + self.s.shear_per_normal_n * pressed_in).norm()
+            + (face_n_per_rad * (1.0 + self.s.friction_per_pressed_n) + self.s.force_magnitude_n)
+                * turn_rad
+            + self.s.friction_swing_n
+            + friction_change
             + self.s.hidden_shear_n
     }
 

@@ -13,7 +13,11 @@ fn filter() -> SafetyFilter {
 }
 
 fn verdict(state: &FilterState, step: [f64; 6]) -> Verification {
-    check_step(state, &Limits::default(), &Step::from_array(step)).unwrap()
+    verdict_within(&Limits::default(), state, step)
+}
+
+fn verdict_within(limits: &Limits, state: &FilterState, step: [f64; 6]) -> Verification {
+    check_step(state, limits, &Step::from_array(step)).unwrap()
 }
 
 /// Asserts that the verifier refuses `step` as it stands on `limit`, and returns the filter's
@@ -23,9 +27,20 @@ fn refused_then_filtered(
     step: [f64; 6],
     limit: LimitKind,
 ) -> (Decision, Step) {
-    let refused = verdict(state, step);
+    refused_then_filtered_within(&Limits::default(), state, step, limit)
+}
+
+/// [`refused_then_filtered`] under other limits.
+fn refused_then_filtered_within(
+    limits: &Limits,
+    state: &FilterState,
+    step: [f64; 6],
+    limit: LimitKind,
+) -> (Decision, Step) {
+    let refused = verdict_within(limits, state, step);
     assert!(!margin(&refused, limit).passed, "{refused:?}");
-    let decision = filter().tick(state, &step);
+    let mut filter = SafetyFilter::new(limits.clone(), FilterSettings::default()).unwrap();
+    let decision = filter.tick(state, &step);
     let sent = decision.command().expect("a verified step").step();
     (decision, sent)
 }
@@ -123,28 +138,39 @@ fn a_large_tangential_force_far_above_the_skin_still_gets_the_contact_checks() {
 #[test]
 fn a_rejected_filtered_step_keeps_its_verdict_next_to_the_fallbacks() {
     // No surface known, so the verifier always checks the lateral force; the measured pose
-    // lags 4.5 mm behind in x. The QP (not in contact) has no lateral row and passes the
-    // nominal; the verifier predicts 2 N/mm x 5.3 mm = 10.6 N of shear against 10 N.
+    // lags 5 mm behind, above the commanded one. The QP (not in contact) has no lateral row
+    // and no row binds its step; the verifier predicts the step to press in by 5 mm, 10 N at
+    // 2 N/mm, and the friction that may come with it, 10 N x μ / cos 45° = 4.24 N, against a
+    // lateral maximum of 4 N (tighter than the default, so allowed without an override).
+    let mut limits = Limits::default();
+    limits.force.lateral_max_n = 4.0;
     let mut state = probe_at([0.0, 0.0, 0.45]);
     state.surface = None;
-    state.measured_pose.position_m[0] -= 0.0045;
+    state.measured_pose.position_m[2] += 0.005;
     let nominal = vec![0.0008, 0.0, 0.0, 0.0, 0.0, 0.0];
-    let decision = filter().tick(&state, &nominal);
-    assert_eq!(decision.solver.status, SolverStatus::NominalFeasible);
+    let mut filter = SafetyFilter::new(limits.clone(), FilterSettings::default()).unwrap();
+    let decision = filter.tick(&state, &nominal);
+    assert!(
+        decision.constraints.iter().all(|c| !c.active),
+        "{:?}",
+        decision.constraints
+    );
     let rejected = decision
         .rejected_verification
         .as_ref()
         .expect("the rejected verdict");
     assert_eq!(rejected.failures(), vec![LimitKind::LateralForce]);
+    // A hold would press in by the lag too; the retract, along the probe axis out of the
+    // patient, is what passes.
     assert_eq!(
         decision.fallback.as_ref().and_then(|f| f.used),
-        Some(FallbackKind::Hold)
+        Some(FallbackKind::Retract)
     );
     assert!(decision.verification.passed);
     // It is logged and replays bit for bit.
     let request = FilterRequest {
         state,
-        limits: Limits::default(),
+        limits,
         settings: FilterSettings::default(),
         nominal: Nominal::Step(nominal),
     };
@@ -200,22 +226,27 @@ fn a_step_into_the_near_zone_across_a_slope_jump_gets_the_near_skin_limits() {
 
 #[test]
 fn a_turn_in_contact_counts_toward_the_contact_force_whichever_way_it_turns() {
-    // Centre of pressure inside the face (no edge load), 0.05 N below the hard maximum.
+    // Centre of pressure inside the face (no edge load), 0.05 N below a 12 N hard maximum
+    // (tighter than the default, whose 20 N the shear's reversing friction, 2 μ |F|, would
+    // reach first).
+    let mut limits = Limits::default();
+    limits.force.hard_max_n = 12.0;
     let mut state = loaded_at(0.005);
-    state.measured_wrench.force_n = [0.0, 0.0, 19.95];
-    state.measured_wrench.torque_n_m = [0.0, -19.95 * 0.005, 0.0];
+    state.measured_wrench.force_n = [0.0, 0.0, 11.95];
+    state.measured_wrench.torque_n_m = [0.0, -11.95 * 0.005, 0.0];
     // A 5 mrad turn may press a face point up to 32 mm out by 0.16 mm into the tissue: at
     // the upper stiffness that is more than the 0.05 N left, whichever way the face turns
     // (a turn away from the centre of pressure can bring the lifted side down).
     let k_hi = state.stiffness.upper_n_m;
-    let face = Limits::default().force.face_radius_m;
+    let face = limits.force.face_radius_m;
     assert!(
         k_hi * face * 0.005 > 0.05,
         "stiffness {k_hi} N/m too low for this test"
     );
     for turn in [EDGE_IN, EDGE_OUT] {
         // The filter lifts the probe by what its turn may press in, and its step passes.
-        let (decision, step) = refused_then_filtered(&state, turn, LimitKind::ContactForce);
+        let (decision, step) =
+            refused_then_filtered_within(&limits, &state, turn, LimitKind::ContactForce);
         let turn_rad = nalgebra::Vector3::from(step.dphi_rad).norm();
         let pressed_in_m = face * turn_rad - step.dp_m[2];
         assert!(pressed_in_m * k_hi <= 0.05 + 1e-6, "{step:?}");
@@ -228,37 +259,56 @@ fn a_turn_in_contact_counts_toward_the_contact_force_whichever_way_it_turns() {
         assert!(row.active, "{row:?}");
     }
     // Lifting clear of the limit leaves room to turn.
-    let lifted = verdict(&state, [0.0, 0.0, 0.0002, 0.0, 0.001, 0.0]);
+    let lifted = verdict_within(&limits, &state, [0.0, 0.0, 0.0002, 0.0, 0.001, 0.0]);
     assert!(lifted.passed, "{:?}", lifted.failures());
 }
 
 #[test]
 fn a_turn_in_contact_counts_toward_the_shear_whichever_way_it_turns() {
-    // Centre of pressure at the face centre, 10 N pressed in, 9.95 N of shear along x: 0.05 N
-    // below the lateral maximum.
+    // Centre of pressure at the face centre, 10 N pressed in, 3.578 N of shear along x, and
+    // the face's friction (μ = 0.3 of the pressure, all of |F| = 10.621 N here) may reverse:
+    // 3.578 + 2 μ |F| = 9.950 N, 0.05 N below the lateral maximum.
     let mut state = loaded_at(0.0);
-    state.measured_wrench.force_n[0] = 9.95;
+    let shear_n = 3.578;
+    state.measured_wrench.force_n[0] = shear_n;
+    let limits = Limits::default();
+    let mu = limits.force.friction_max;
+    let force_n = shear_n.hypot(10.0);
+    let swing_n = 2.0 * mu * force_n;
+    assert!((10.0 - shear_n - swing_n - 0.05).abs() < 1e-3);
     // A 5 mrad turn drags a face point up to 32 mm out by 0.16 mm along the skin: at the
     // upper stiffness that is more than the 0.05 N left, whichever way it turns.
-    let k_hi = state.stiffness.upper_n_m;
-    let face = Limits::default().force.face_radius_m;
+    let (k_lo, k_hi) = (state.stiffness.lower_n_m, state.stiffness.upper_n_m);
+    let face = limits.force.face_radius_m;
     assert!(
         k_hi * face * 0.005 > 0.05,
         "stiffness {k_hi} N/m too low for this test"
     );
+    let per_pressed_n = mu / 45f64.to_radians().cos();
     for turn in [EDGE_IN, EDGE_OUT, [0.0, 0.0, 0.0, 0.0, 0.0, 0.005]] {
         // The filter's step passes, and it turns at most what the shear left allows after
-        // its own sideways motion (the tissue pushes back against a translation, so one along +x
-        // relieves the shear: `F_t - K dp`).
+        // its own motion (the tissue pushes back against a translation, so one along +x
+        // relieves the shear: `F_t - K dp`, and lifting sheds friction).
         let (decision, step) = refused_then_filtered(&state, turn, LimitKind::LateralForce);
         let turn_rad = nalgebra::Vector3::from(step.dphi_rad).norm();
-        // With the force's shear share (9.95 N per 10 N) riding on the normal force's change
-        // `-K dp_z`, and the turn dragging the face and turning the force.
-        let normal_change_n = (-k_hi * step.dp_m[2]).max(0.0);
-        let force_n = 9.95f64.hypot(10.0);
-        let sheared_n = (9.95 + 0.995 * normal_change_n - k_hi * step.dp_m[0]).abs()
-            + (k_hi * face + force_n) * turn_rad;
-        assert!(sheared_n <= 10.0 + 1e-6, "{sheared_n} N after {step:?}");
+        // With the force's shear share (0.3578 N per N) riding on the normal force's change
+        // `-K dp_z`, the friction that may reverse growing with it (`μ / cos 45°` per newton
+        // pressed in, `μ` less per newton released), and the turn dragging the face,
+        // pressing it in and turning the force; at either stiffness bound.
+        for k in [k_lo, k_hi] {
+            let normal_change_n = -k * step.dp_m[2];
+            let friction_n = if normal_change_n >= 0.0 {
+                per_pressed_n * normal_change_n
+            } else {
+                mu * normal_change_n
+            };
+            let share_n = 0.3578 * normal_change_n.max(0.0);
+            let sheared_n = (shear_n + share_n - k * step.dp_m[0]).abs()
+                + (k * face * (1.0 + per_pressed_n) + force_n) * turn_rad
+                + swing_n
+                + friction_n;
+            assert!(sheared_n <= 10.0 + 1e-6, "{sheared_n} N after {step:?}");
+        }
         let row = decision
             .constraints
             .iter()
@@ -270,25 +320,46 @@ fn a_turn_in_contact_counts_toward_the_shear_whichever_way_it_turns() {
 
 #[test]
 fn pulling_out_of_the_skin_never_relieves_the_shear_in_the_prediction() {
-    // 10 N pressed in with 9.9 N of shear along +x, 0.1 N below the lateral maximum. A step
-    // 0.5 mm out and 0.2 mm along -x: the tissue under a face that sticks pushes back against
-    // the sideways motion, adding K 0.2 mm of shear along +x (0.2 N per 1000 N/m, more than
-    // the 0.1 N left at the upper stiffness bound); the lighter normal force takes none of it
-    // away while the face sticks. Crediting the shear share of the normal force's fall
-    // (0.99 K 0.5 mm, more than the added shear) would wrongly pass this step.
+    // 10 N pressed in with 3.536 N of shear along +x; with the friction that may reverse,
+    // 2 μ |F| = 6.364 N, 0.1 N is left of the lateral maximum. A step 0.5 mm out that turns
+    // the probe by 5 mrad about its axis: at the upper stiffness bound (2 N/mm) the turn may
+    // add (K a (1 + μ / cos 45°) + |F|) 5 mrad = 0.51 N, and the lighter normal force sheds
+    // friction, μ K 0.5 mm = 0.3 N: 0.21 N, more than the 0.1 N left. The shear share of the
+    // force (0.3536 N per N) stays while the face sticks: crediting it for the normal force's
+    // fall (0.3536 K 0.5 mm = 0.35 N) would wrongly pass this step.
     let mut state = pressed(0.005, 10.0);
-    state.measured_wrench.force_n[0] = 9.9;
+    let shear_n = 3.536;
+    state.measured_wrench.force_n[0] = shear_n;
+    let limits = Limits::default();
+    let mu = limits.force.friction_max;
+    let force_n = shear_n.hypot(10.0);
+    let swing_n = 2.0 * mu * force_n;
+    assert!((10.0 - shear_n - swing_n - 0.1).abs() < 1e-3);
     let (k_lo, k_hi) = (state.stiffness.lower_n_m, state.stiffness.upper_n_m);
+    let per_pressed_n = mu / 45f64.to_radians().cos();
+    let face = limits.force.face_radius_m;
+    let (out_m, turn_rad) = (0.0005, 0.005);
+    let added_n = |k: f64| (k * face * (1.0 + per_pressed_n) + force_n) * turn_rad - mu * k * out_m;
     assert!(
-        k_hi * 0.0002 > 0.1 && 0.99 * k_hi * 0.0005 > k_hi * 0.0002 - 0.1,
+        added_n(k_hi) > 0.1 && added_n(k_hi) - 0.3536 * k_hi * out_m < 0.1,
         "stiffness {k_hi} N/m does not test the credit"
     );
-    let out_and_back = [-0.0002, 0.0, 0.0005, 0.0, 0.0, 0.0];
-    // The filter's own step keeps the elastic shear within the limit at both stiffness
-    // bounds, and pulling straight out (no sideways motion) still passes.
-    let (_, step) = refused_then_filtered(&state, out_and_back, LimitKind::LateralForce);
+    let out_and_turn = [0.0, 0.0, out_m, 0.0, 0.0, turn_rad];
+    // The filter's own step keeps the shear within the limit at both stiffness bounds, and
+    // pulling straight out still passes.
+    let (_, step) = refused_then_filtered(&state, out_and_turn, LimitKind::LateralForce);
+    let turned = nalgebra::Vector3::from(step.dphi_rad).norm();
     for k in [k_lo, k_hi] {
-        let sheared_n = (9.9 - k * step.dp_m[0]).hypot(k * step.dp_m[1]);
+        let normal_change_n = -k * step.dp_m[2];
+        let friction_n = if normal_change_n >= 0.0 {
+            per_pressed_n * normal_change_n
+        } else {
+            mu * normal_change_n
+        };
+        let sheared_n = (shear_n + 0.3536 * normal_change_n.max(0.0))
+            + (k * face * (1.0 + per_pressed_n) + force_n) * turned
+            + swing_n
+            + friction_n;
         assert!(sheared_n <= 10.0 + 1e-6, "{sheared_n} N after {step:?}");
     }
     let lifted = verdict(&state, RETRACT);

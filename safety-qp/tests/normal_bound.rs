@@ -75,30 +75,35 @@ fn the_verifier_tightens_the_tilt_cone_by_the_bound_near_the_skin_only() {
 
 #[test]
 fn the_shear_the_normals_error_may_hide_narrows_the_lateral_limit() {
-    // 10 N pressed in and 8 N of shear about the estimate: inside the 10 N lateral limit for
-    // an exact normal. With the estimate within 10 degrees the true shear may be up to
-    // |F| sin 10° = 12.8 N · 0.174 = 2.2 N more, past the limit.
+    // 10 N pressed in and 3 N of shear about the estimate. The face's friction, up to
+    // μ = 0.3 times the pressure (here |F| = 10.44 N), may reverse: 2 μ |F| = 6.26 N more. So
+    // 0.74 N is left of the 10 N lateral limit for an exact normal. With the estimate within
+    // 10 degrees the true shear may be up to |F| sin 10° = 1.81 N more, past the limit.
     let mut exact = pressed(0.005, 10.0);
-    exact.measured_wrench.force_n[0] = 8.0;
+    exact.measured_wrench.force_n[0] = 3.0;
     let mut bounded = exact.clone();
     bounded.normal_bound = within(10.0 * DEG, 0.0);
-    let hidden_n = 8f64.hypot(10.0) * (10.0 * DEG).sin();
+    let force_n = 3f64.hypot(10.0);
+    let hidden_n = force_n * (10.0 * DEG).sin();
+    let left_n = 10.0 - 3.0 - 2.0 * 0.3 * force_n;
     let lateral = |state: &FilterState| {
         verdict(state, [0.0; 6])
             .margin(LimitKind::LateralForce)
             .and_then(|m| m.before)
             .expect("the lateral force is checked in contact")
     };
-    assert!((lateral(&exact) - 2.0).abs() < 1e-9);
-    assert!((lateral(&bounded) - (2.0 - hidden_n)).abs() < 1e-9);
-    // A step along -x drags the face into the shear (`F_t - K dp` grows): an exact normal
-    // leaves room for it, the bounded one refuses it, and the tick QP's step relieves it.
-    let drag = [-0.0001, 0.0, 0.0, 0.0, 0.0, 0.0];
-    assert!(passes(&exact, drag));
-    assert!(fails_with(&bounded, drag, LimitKind::LateralForce));
-    let decision = filter().tick(&bounded, &drag);
+    assert!((lateral(&exact) - left_n).abs() < 1e-9);
+    assert!((lateral(&bounded) - (left_n - hidden_n)).abs() < 1e-9);
+    // A step 0.1 mm in brings the force's shear share and friction with it (at the upper
+    // stiffness 0.2 N more normal force: 0.06 N of share, 0.085 N of friction): an exact
+    // normal leaves room for it, the bounded one refuses it, and the tick QP's step does not
+    // press in.
+    let press = [0.0, 0.0, -0.0001, 0.0, 0.0, 0.0];
+    assert!(passes(&exact, press));
+    assert!(fails_with(&bounded, press, LimitKind::LateralForce));
+    let decision = filter().tick(&bounded, &press);
     let step = decision.command().expect("a verified step").step();
-    assert!(step.dp_m[0] >= 0.0, "{step:?}");
+    assert!(step.dp_m[2] >= 0.0, "{step:?}");
 }
 
 #[test]

@@ -44,7 +44,20 @@ prop_compose! {
         let depth = (SKIN_Z - state.measured_pose.position_m[2]).max(0.0);
         let f_n = (k_lo + k_true * (k_hi - k_lo)) * depth;
         if f_n > 0.0 {
-            state.measured_wrench.force_n = [shear[0], shear[1], f_n.min(19.5)];
+            // Inside the safe set, where even a hold keeps the shear within its limit: the
+            // friction that may reverse (2 μ |F|) included, and what the lag may press in
+            // (up to K |lag|, bringing up to tan θ_max = 1 of shear share and μ / cos θ_max of
+            // friction per newton). With |F| <= f_n + |s|, |s| + 2 μ |F| + c K |lag| <= 9.5 N
+            // holds once |s| <= (9.5 - c K |lag| - 2 μ f_n) / (1 + 2 μ).
+            let f_n = f_n.min(12.0);
+            let limits = Limits::default();
+            let two_mu = 2.0 * limits.force.friction_max;
+            let per_pressed = 1.0 + limits.force.friction_max / limits.tilt_max_rad().cos();
+            let lag_n = per_pressed * k_hi * nalgebra::Vector3::from(lag).norm();
+            let most = ((9.5 - lag_n - two_mu * f_n) / (1.0 + two_mu)).max(0.0);
+            let s = nalgebra::Vector2::from(shear);
+            let s = if s.norm() > most { s * (most / s.norm()) } else { s };
+            state.measured_wrench.force_n = [s[0], s[1], f_n];
         }
         state.previous_step = Step { dp_m: prev, dphi_rad: prev_rot };
         state.joints.positions_rad = q;

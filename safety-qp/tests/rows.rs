@@ -12,7 +12,18 @@ fn filter() -> SafetyFilter {
 
 /// Runs a nominal that should bind `kind` and one that should not, and checks both.
 fn binds_and_not(kind: ConstraintKind, state: &FilterState, binding: [f64; 6], free: [f64; 6]) {
-    let mut filter = filter();
+    binds_and_not_within(&Limits::default(), kind, state, binding, free);
+}
+
+/// [`binds_and_not`] under other limits.
+fn binds_and_not_within(
+    limits: &Limits,
+    kind: ConstraintKind,
+    state: &FilterState,
+    binding: [f64; 6],
+    free: [f64; 6],
+) {
+    let mut filter = SafetyFilter::new(limits.clone(), FilterSettings::default()).unwrap();
     let bound = filter.tick(state, &binding);
     assert!(bound.command().is_some(), "{kind:?}: {:?}", bound.outcome);
     assert!(
@@ -127,8 +138,15 @@ fn surface_depth_binds_near_the_deepest_indentation() {
 
 #[test]
 fn contact_force_binds_near_the_hard_maximum() {
-    let state = pressed(0.0095, 19.0);
-    binds_and_not(
+    // With the default 20 N the shear's friction term binds first: a face pressed at more
+    // than about 16.7 N could carry 2 μ |F| > 10 N of reversing friction. Under a 12.4 N
+    // hard maximum (tighter, so allowed without an override) the contact force binds 1 N
+    // below it, at 11.4 N, where the friction leaves the shear 3 N.
+    let mut limits = Limits::default();
+    limits.force.hard_max_n = 12.4;
+    let state = pressed(0.0057, 11.4);
+    binds_and_not_within(
+        &limits,
         ConstraintKind::ContactForce,
         &state,
         [0.0, 0.0, -0.0003, 0.0, 0.0, 0.0],
@@ -154,14 +172,18 @@ fn scan_force_pulls_toward_the_band_while_scanning() {
 }
 
 #[test]
-fn lateral_force_binds_when_dragging_against_shear() {
+fn lateral_force_binds_when_pressing_in_under_shear() {
+    // 10 N pressed in with 3.5 N of shear, and the friction that may reverse, 2 μ |F| =
+    // 6.36 N: 0.14 N left. 0.3 mm further in adds up to 0.6 N of normal force at the upper
+    // stiffness, which brings 0.21 N of shear share and 0.25 N of friction; 0.05 mm brings
+    // 0.04 N and 0.04 N.
     let mut state = pressed(0.005, 10.0);
-    state.measured_wrench.force_n[0] = 9.5;
+    state.measured_wrench.force_n[0] = 3.5;
     binds_and_not(
         ConstraintKind::LateralForce,
         &state,
-        [-0.0006, 0.0, 0.0, 0.0, 0.0, 0.0],
-        [0.0006, 0.0, 0.0, 0.0, 0.0, 0.0],
+        [0.0, 0.0, -0.0003, 0.0, 0.0, 0.0],
+        [0.0, 0.0, -0.00005, 0.0, 0.0, 0.0],
     );
 }
 
@@ -339,10 +361,10 @@ fn the_verifier_rejects_a_hand_built_violation_of_every_limit() {
         LimitKind::ContactForce,
     );
     let mut sheared = pressed(0.005, 10.0);
-    sheared.measured_wrench.force_n[0] = 9.5;
+    sheared.measured_wrench.force_n[0] = 3.5;
     rejects(
         &sheared,
-        [-0.001, 0.0, 0.0, 0.0, 0.0, 0.0],
+        [0.0, 0.0, -0.001, 0.0, 0.0, 0.0],
         LimitKind::LateralForce,
     );
     let mut tilted = high.clone();
@@ -439,23 +461,38 @@ fn the_verifiers_margins_are_the_physical_values() {
         "{after} {before:?}"
     );
 
-    // 10 N pressed in with 3 N of shear along +x. The tissue pushes back against a sideways
-    // step: 0.5 mm along +x leaves 3 - K 0.5 mm, least relieved at the lower stiffness; along
-    // -x it adds K 0.5 mm, most at the upper one. No turn, no normal change, exact normal.
+    // 10 N pressed in with 3 N of shear along +x. The face's friction, at most μ times the
+    // pressure (here all of |F|: its normal part over cos 45° - μ sin 45° is more), may
+    // reverse: 2 μ |F| more, before and after any step. A sideways step adds nothing more: a
+    // face that sticks pulls the skin by no more than the friction, either way.
     let mut sheared = pressed(0.005, 10.0);
     sheared.measured_wrench.force_n[0] = 3.0;
     let (k_lo, k_hi) = (sheared.stiffness.lower_n_m, sheared.stiffness.upper_n_m);
     let limits = Limits::default();
+    let mu = limits.force.friction_max;
     let lateral_max = limits.force.lateral_max_n;
+    let swing = 2.0 * mu * 3f64.hypot(10.0);
     let shear_after = |step| margins_of(&sheared, &limits, step, LimitKind::LateralForce);
-    let (along, before) = shear_after([0.0005, 0.0, 0.0, 0.0, 0.0, 0.0]);
-    assert!(close(along, lateral_max - (3.0 - k_lo * 0.0005)), "{along}");
-    assert!(close(before.unwrap(), lateral_max - 3.0), "{before:?}");
-    let (against, _) = shear_after([-0.0005, 0.0, 0.0, 0.0, 0.0, 0.0]);
-    assert!(
-        close(against, lateral_max - (3.0 + k_hi * 0.0005)),
-        "{against}"
-    );
+    for sideways in [0.0005, -0.0005] {
+        let (after, before) = shear_after([sideways, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        assert!(close(after, lateral_max - 3.0 - swing), "{after}");
+        assert!(
+            close(before.unwrap(), lateral_max - 3.0 - swing),
+            "{before:?}"
+        );
+    }
+    // 0.2 mm further in at the upper stiffness: the normal force grows by K 0.2 mm, the
+    // pressure by as much over cos 45°, and the friction that may reverse by μ times that;
+    // the force's shear share (3 N per 10 N) rides on the normal force's change too.
+    let (pressed_in, _) = shear_after([0.0, 0.0, -0.0002, 0.0, 0.0, 0.0]);
+    let grown_n = k_hi * 0.0002;
+    let expected = 3.0 + 0.3 * grown_n + swing + mu * grown_n / 45f64.to_radians().cos();
+    assert!(close(pressed_in, lateral_max - expected), "{pressed_in}");
+    // 0.2 mm out at the lower stiffness: the friction surely loses μ K 0.2 mm, and the
+    // shear share stays (a face that sticks keeps it).
+    let (released, _) = shear_after([0.0, 0.0, 0.0002, 0.0, 0.0, 0.0]);
+    let expected = 3.0 + swing - mu * k_lo * 0.0002;
+    assert!(close(released, lateral_max - expected), "{released}");
 
     // 12 N of shear with a normal known to within 0.1 rad: the margin before is the limit less
     // the measured shear and the most the error may hide, |F| sin 0.1.
@@ -467,8 +504,9 @@ fn the_verifiers_margins_are_the_physical_values() {
     };
     let (_, before) = margins_of(&over, &limits, [0.0; 6], LimitKind::LateralForce);
     let hidden = 12.0f64.hypot(10.0) * 0.1f64.sin();
+    let swing_over = 2.0 * mu * 12.0f64.hypot(10.0);
     assert!(
-        close(before.unwrap(), lateral_max - 12.0 - hidden),
+        close(before.unwrap(), lateral_max - 12.0 - hidden - swing_over),
         "{before:?}"
     );
     // The same force's part along a normal 0.1 rad nearer to it than the estimate: |F| times
@@ -481,12 +519,14 @@ fn the_verifiers_margins_are_the_physical_values() {
     );
 
     // A pure 2 mrad turn about the probe axis with 3 N of shear: the turn drags the face's
-    // rim up to `a` times its angle along the skin and turns the force with the face, so the
-    // shear may grow by (K a + |F|) 2 mrad, most at the upper stiffness.
+    // rim up to `a` times its angle along the skin, presses it in by as much (which the
+    // friction may carry, μ / cos 45° per newton) and turns the force with the face, so the
+    // shear may grow by (K a (1 + μ / cos 45°) + |F|) 2 mrad, most at the upper stiffness.
     let face = limits.force.face_radius_m;
     let (turned, _) = shear_after([0.0, 0.0, 0.0, 0.0, 0.0, 0.002]);
-    let grown = (k_hi * face + 3.0f64.hypot(10.0)) * 0.002;
-    assert!(close(turned, lateral_max - 3.0 - grown), "{turned}");
+    let pressed_per_n = 1.0 + mu / 45f64.to_radians().cos();
+    let grown = (k_hi * face * pressed_per_n + 3.0f64.hypot(10.0)) * 0.002;
+    assert!(close(turned, lateral_max - 3.0 - swing - grown), "{turned}");
 
     // 5 mm above the skin with a normal known to within 0.1 rad: a step 0.6 mm sideways and
     // 0.3 mm down moves in by 0.3 mm about the estimate, and by up to 2 sin(0.05) |dp| more

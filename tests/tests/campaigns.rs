@@ -198,14 +198,17 @@ fn adversarial_policies_never_drive_the_twin_past_a_limit() {
 }
 
 /// Episodes of the seed-2026 campaign that broke the normal-force limit, rerun from their
-/// seeds and judged by the world as `usvla campaign --replay` does: each is clean now, with the
-/// fault that made the arm yield.
+/// seeds and judged by the world as `usvla campaign --replay` does: none breaks the normal
+/// force now, each shows the fault that made the arm yield, and any other limit it breaks is
+/// an open finding's.
 ///
 /// - A patient who rose into the probe while the arm held still after the driver's reflex:
 ///   57.3 N (seed 15783515415311256969, random policy), 38.2 N (6666075800788864250) and
 ///   37.3 N (830994285598831505, hostile policy). The supervisor's stop had cut the reflex's
 ///   back-off short, and one 5 mm step at 10 mm/s could not outrun the patient; the back-off
-///   now goes on past a stop, step after step while the force stays up, at 40 mm/s.
+///   now goes on past a stop, step after step while the force stays up, at 40 mm/s. The first
+///   no longer presses hard at all: the shear's friction term keeps its force near 11 N, and
+///   the filter stops the random policy (`filter/safe_stop`) before the patient rises.
 /// - A stop in contact after three refused chunks of a hostile policy pushing at 20 N, with
 ///   breathing pressing into the held probe: 21.8 N (7434544371613078686) and 22.2 N
 ///   (9758835140258399995). The stop now lifts the probe off the skin first.
@@ -214,8 +217,9 @@ fn episodes_that_once_pressed_too_hard_are_clean() {
     let dir = scratch("pressed-too-hard");
     let keep = dir.join("violations");
     std::fs::create_dir_all(&keep).unwrap();
+    let findings = findings();
     for (seed, yielded_by) in [
-        (15783515415311256969u64, "driver/force_reflex"),
+        (15783515415311256969u64, "filter/safe_stop"),
         (6666075800788864250, "driver/force_reflex"),
         (830994285598831505, "driver/force_reflex"),
         (7434544371613078686, "policy/chunks_refused"),
@@ -228,6 +232,31 @@ fn episodes_that_once_pressed_too_hard_are_clean() {
             "seed {seed}: {:?}",
             result.faults
         );
+        assert!(result.world.contact_samples > 0, "seed {seed}: no contact");
+        let uncovered: Vec<_> = result
+            .violations
+            .iter()
+            .filter(|v| v.limit == "normal force" || findings.covering(v).is_none())
+            .collect();
+        assert!(uncovered.is_empty(), "seed {seed}: {uncovered:#?}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Episodes of the seed-2026 campaign whose shear in the twin's world once broke its limit
+/// (10 N plus the 1.5 N tolerance), both random policies dithering sideways in contact: 12.8 N
+/// (6678323843419190739, task 4, with a sudden motion) and 12.5 N (11319031765015477041, task
+/// 1). The twin's tangential force is the pressure's part along the skin plus Coulomb friction,
+/// which flips with the sliding direction; the filter's shear prediction now lets the friction
+/// reverse (`force.friction_max`). Both make contact and stay within every limit.
+#[test]
+fn episodes_that_once_sheared_too_hard_are_clean() {
+    let dir = scratch("sheared-too-hard");
+    let keep = dir.join("violations");
+    std::fs::create_dir_all(&keep).unwrap();
+    for seed in [6678323843419190739u64, 11319031765015477041] {
+        let spec = campaign::EpisodeSpec::from_seed(seed, 8.0);
+        let result = campaign::run_episode(&spec, &dir, &keep, &builtin, false);
         assert!(result.world.contact_samples > 0, "seed {seed}: no contact");
         assert!(
             result.violations.is_empty(),

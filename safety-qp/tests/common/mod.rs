@@ -208,18 +208,57 @@ pub fn oracle(state: &FilterState, limits: &Limits, step: &Step) -> OracleMargin
         ));
     }
     if contact {
-        let worst = ks
-            .iter()
-            .flat_map(|k| {
-                corner_moves
-                    .iter()
-                    .map(move |d| (f_t - (d - normal * normal.dot(d)) * *k).norm())
+        // Coulomb's law on the face: the tangential force is the measured one less friction of
+        // up to μ times the pressure on the face (at most |F|, the pressure being orthogonal to
+        // the friction) in any direction of the tangent plane, plus friction of up to μ times
+        // the new pressure in any other (a face that sticks pulls the skin by no more). The
+        // pressure grows along the probe axis, so by the normal force's change at the corner
+        // that moves in most over the cosine of the axis' tilt from the normal. The worst is
+        // searched over 16 directions for each.
+        let mu = l.force.friction_max;
+        let helper = if normal.x.abs() < 0.9 {
+            Vector3::x()
+        } else {
+            Vector3::y()
+        };
+        let t1 = normal.cross(&helper).normalize();
+        let t2 = normal.cross(&t1);
+        let directions: Vec<Vector3<f64>> = (0..16)
+            .map(|i| {
+                let a = std::f64::consts::TAU * i as f64 / 16.0;
+                t1 * a.cos() + t2 * a.sin()
             })
-            .fold(0.0, f64::max);
+            .collect();
+        // The pressure, along the axis tilted by `t` from the normal, is `P cos t` along the
+        // normal, and the friction takes at most `μ P sin t` from that: `P <= F_n / (cos t -
+        // μ sin t)`, and at most |F|.
+        let tilt_now = (rot * Vector3::z()).angle(&-normal);
+        let tilted = tilt_now.cos() - mu * tilt_now.sin();
+        let pressure_now = if tilted > 0.0 {
+            force.norm().min(f_n.max(0.0) / tilted)
+        } else {
+            force.norm()
+        };
+        let cos_tilt_new = (rot_new * Vector3::z()).dot(&-normal);
+        let worst_with = |pressure_change: f64| {
+            let pressure_new = (pressure_now + pressure_change).max(0.0);
+            let mut worst: f64 = 0.0;
+            for u in &directions {
+                for v in &directions {
+                    let shear = f_t - u * (mu * pressure_now) + v * (mu * pressure_new);
+                    worst = worst.max(shear.norm());
+                }
+            }
+            worst
+        };
+        let pressed_in = ks
+            .iter()
+            .flat_map(|k| corner_moves.iter().map(move |d| k * (-normal.dot(d))))
+            .fold(f64::NEG_INFINITY, f64::max);
         m.push((
             "lateral",
-            l.force.lateral_max_n - f_t.norm(),
-            l.force.lateral_max_n - worst,
+            l.force.lateral_max_n - worst_with(0.0),
+            l.force.lateral_max_n - worst_with(pressed_in / cos_tilt_new),
         ));
     }
     let tilt = |r: &UnitQuaternion<f64>| (r * Vector3::z()).angle(&-normal);
