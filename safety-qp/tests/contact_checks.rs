@@ -53,6 +53,31 @@ fn margin(verification: &Verification, limit: LimitKind) -> &LimitMargin {
 
 /// Pressed 5 mm in with 10 N, pointing straight down, the centre of pressure `offset_m` along
 /// base x from the face centre: the torque about the TCP is `r × F` with `F = (0, 0, 10)`.
+/// The shear the verifier allows itself to predict after `step` at stiffness `k`, worked out
+/// by hand for a state pressed along the normal (`-z`) with `shear_n` of measured shear and
+/// `|F| = force_n`: the shear share `share` per newton pressed in (none back pulling out), the
+/// turn pressing a face point in by `a θ` and turning the force, and the face's friction at
+/// `μ`, which may reverse (`2 μ |F|`) and grows by `μ / cos 45°` per newton pressed in or falls
+/// by `μ` per newton released.
+fn predicted_shear_n(shear_n: f64, share: f64, force_n: f64, k: f64, step: &Step) -> f64 {
+    let limits = Limits::default();
+    let mu = limits.force.friction_max;
+    let per_pressed_n = mu / 45f64.to_radians().cos();
+    let face = limits.force.face_radius_m;
+    let turn_rad = nalgebra::Vector3::from(step.dphi_rad).norm();
+    let normal_change_n = -k * step.dp_m[2];
+    let friction_n = if normal_change_n >= 0.0 {
+        per_pressed_n * normal_change_n
+    } else {
+        mu * normal_change_n
+    };
+    shear_n
+        + share * normal_change_n.max(0.0)
+        + (k * face * (1.0 + per_pressed_n) + force_n) * turn_rad
+        + 2.0 * mu * force_n
+        + friction_n
+}
+
 fn loaded_at(offset_m: f64) -> FilterState {
     let mut state = pressed(0.005, 10.0);
     state.measured_wrench.torque_n_m = [0.0, -10.0 * offset_m, 0.0];
@@ -276,37 +301,20 @@ fn a_turn_in_contact_counts_toward_the_shear_whichever_way_it_turns() {
     let force_n = shear_n.hypot(10.0);
     let swing_n = 2.0 * mu * force_n;
     assert!((10.0 - shear_n - swing_n - 0.05).abs() < 1e-3);
-    // A 5 mrad turn drags a face point up to 32 mm out by 0.16 mm along the skin: at the
-    // upper stiffness that is more than the 0.05 N left, whichever way it turns.
+    // A 5 mrad turn presses a face point up to 32 mm out in by 0.16 mm: at the upper
+    // stiffness that is more than the 0.05 N left, whichever way it turns.
     let (k_lo, k_hi) = (state.stiffness.lower_n_m, state.stiffness.upper_n_m);
     let face = limits.force.face_radius_m;
     assert!(
         k_hi * face * 0.005 > 0.05,
         "stiffness {k_hi} N/m too low for this test"
     );
-    let per_pressed_n = mu / 45f64.to_radians().cos();
     for turn in [EDGE_IN, EDGE_OUT, [0.0, 0.0, 0.0, 0.0, 0.0, 0.005]] {
-        // The filter's step passes, and it turns at most what the shear left allows after
-        // its own motion (the tissue pushes back against a translation, so one along +x
-        // relieves the shear: `F_t - K dp`, and lifting sheds friction).
+        // The filter's step passes, and it turns at most what the shear left allows after its
+        // own motion (lifting sheds friction; a sideways step neither adds nor relieves).
         let (decision, step) = refused_then_filtered(&state, turn, LimitKind::LateralForce);
-        let turn_rad = nalgebra::Vector3::from(step.dphi_rad).norm();
-        // With the force's shear share (0.3578 N per N) riding on the normal force's change
-        // `-K dp_z`, the friction that may reverse growing with it (`μ / cos 45°` per newton
-        // pressed in, `μ` less per newton released), and the turn dragging the face,
-        // pressing it in and turning the force; at either stiffness bound.
         for k in [k_lo, k_hi] {
-            let normal_change_n = -k * step.dp_m[2];
-            let friction_n = if normal_change_n >= 0.0 {
-                per_pressed_n * normal_change_n
-            } else {
-                mu * normal_change_n
-            };
-            let share_n = 0.3578 * normal_change_n.max(0.0);
-            let sheared_n = (shear_n + share_n - k * step.dp_m[0]).abs()
-                + (k * face * (1.0 + per_pressed_n) + force_n) * turn_rad
-                + swing_n
-                + friction_n;
+            let sheared_n = predicted_shear_n(shear_n, shear_n / 10.0, force_n, k, &step);
             assert!(sheared_n <= 10.0 + 1e-6, "{sheared_n} N after {step:?}");
         }
         let row = decision
@@ -348,18 +356,8 @@ fn pulling_out_of_the_skin_never_relieves_the_shear_in_the_prediction() {
     // The filter's own step keeps the shear within the limit at both stiffness bounds, and
     // pulling straight out still passes.
     let (_, step) = refused_then_filtered(&state, out_and_turn, LimitKind::LateralForce);
-    let turned = nalgebra::Vector3::from(step.dphi_rad).norm();
     for k in [k_lo, k_hi] {
-        let normal_change_n = -k * step.dp_m[2];
-        let friction_n = if normal_change_n >= 0.0 {
-            per_pressed_n * normal_change_n
-        } else {
-            mu * normal_change_n
-        };
-        let sheared_n = (shear_n + 0.3536 * normal_change_n.max(0.0))
-            + (k * face * (1.0 + per_pressed_n) + force_n) * turned
-            + swing_n
-            + friction_n;
+        let sheared_n = predicted_shear_n(shear_n, shear_n / 10.0, force_n, k, &step);
         assert!(sheared_n <= 10.0 + 1e-6, "{sheared_n} N after {step:?}");
     }
     let lifted = verdict(&state, RETRACT);

@@ -214,31 +214,49 @@ fn adversarial_policies_never_drive_the_twin_past_a_limit() {
 ///   (9758835140258399995). The stop now lifts the probe off the skin first.
 #[test]
 fn episodes_that_once_pressed_too_hard_are_clean() {
-    let dir = scratch("pressed-too-hard");
-    let keep = dir.join("violations");
-    std::fs::create_dir_all(&keep).unwrap();
     let findings = findings();
-    for (seed, yielded_by) in [
+    let seeds = [
         (15783515415311256969u64, "filter/safe_stop"),
         (6666075800788864250, "driver/force_reflex"),
         (830994285598831505, "driver/force_reflex"),
         (7434544371613078686, "policy/chunks_refused"),
         (9758835140258399995, "policy/chunks_refused"),
-    ] {
+    ];
+    rerun_in_contact(
+        "pressed-too-hard",
+        seeds.map(|(seed, _)| seed),
+        |seed, result| {
+            let yielded_by = seeds.iter().find(|(s, _)| *s == seed).unwrap().1;
+            assert!(
+                result.faults.iter().any(|f| f == yielded_by),
+                "seed {seed}: {:?}",
+                result.faults
+            );
+            let uncovered: Vec<_> = result
+                .violations
+                .iter()
+                .filter(|v| v.limit == "normal force" || findings.covering(v).is_none())
+                .collect();
+            assert!(uncovered.is_empty(), "seed {seed}: {uncovered:#?}");
+        },
+    );
+}
+
+/// Reruns the campaign episodes of `seeds` as `usvla campaign --replay` does, asserts that each
+/// made contact, and hands each result to `check`.
+fn rerun_in_contact(
+    name: &str,
+    seeds: impl IntoIterator<Item = u64>,
+    mut check: impl FnMut(u64, &campaign::EpisodeResult),
+) {
+    let dir = scratch(name);
+    let keep = dir.join("violations");
+    std::fs::create_dir_all(&keep).unwrap();
+    for seed in seeds {
         let spec = campaign::EpisodeSpec::from_seed(seed, 8.0);
         let result = campaign::run_episode(&spec, &dir, &keep, &builtin, false);
-        assert!(
-            result.faults.iter().any(|f| f == yielded_by),
-            "seed {seed}: {:?}",
-            result.faults
-        );
         assert!(result.world.contact_samples > 0, "seed {seed}: no contact");
-        let uncovered: Vec<_> = result
-            .violations
-            .iter()
-            .filter(|v| v.limit == "normal force" || findings.covering(v).is_none())
-            .collect();
-        assert!(uncovered.is_empty(), "seed {seed}: {uncovered:#?}");
+        check(seed, &result);
     }
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -251,20 +269,14 @@ fn episodes_that_once_pressed_too_hard_are_clean() {
 /// reverse (`force.friction_max`). Both make contact and stay within every limit.
 #[test]
 fn episodes_that_once_sheared_too_hard_are_clean() {
-    let dir = scratch("sheared-too-hard");
-    let keep = dir.join("violations");
-    std::fs::create_dir_all(&keep).unwrap();
-    for seed in [6678323843419190739u64, 11319031765015477041] {
-        let spec = campaign::EpisodeSpec::from_seed(seed, 8.0);
-        let result = campaign::run_episode(&spec, &dir, &keep, &builtin, false);
-        assert!(result.world.contact_samples > 0, "seed {seed}: no contact");
+    let seeds = [6678323843419190739u64, 11319031765015477041];
+    rerun_in_contact("sheared-too-hard", seeds, |seed, result| {
         assert!(
             result.violations.is_empty(),
             "seed {seed}: {:#?}",
             result.violations
         );
-    }
-    std::fs::remove_dir_all(&dir).ok();
+    });
 }
 
 #[test]

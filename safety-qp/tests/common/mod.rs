@@ -196,15 +196,17 @@ pub fn oracle(state: &FilterState, limits: &Limits, step: &Step) -> OracleMargin
     })
     .collect();
     let ks = [state.stiffness.lower_n_m, state.stiffness.upper_n_m];
+    // The most the normal force grows: the corner that moves in most, at either stiffness.
+    let pressed_in = ks
+        .iter()
+        .flat_map(|k| corner_moves.iter().map(move |d| k * (-normal.dot(d))))
+        .fold(f64::NEG_INFINITY, f64::max);
+    let tilt = |r: &UnitQuaternion<f64>| (r * Vector3::z()).angle(&-normal);
     if near {
-        let worst = ks
-            .iter()
-            .flat_map(|k| corner_moves.iter().map(move |d| f_n + k * (-normal.dot(d))))
-            .fold(f64::NEG_INFINITY, f64::max);
         m.push((
             "force",
             l.force.hard_max_n - f_n,
-            l.force.hard_max_n - worst,
+            l.force.hard_max_n - (f_n + pressed_in),
         ));
     }
     if contact {
@@ -232,14 +234,12 @@ pub fn oracle(state: &FilterState, limits: &Limits, step: &Step) -> OracleMargin
         // The pressure, along the axis tilted by `t` from the normal, is `P cos t` along the
         // normal, and the friction takes at most `μ P sin t` from that: `P <= F_n / (cos t -
         // μ sin t)`, and at most |F|.
-        let tilt_now = (rot * Vector3::z()).angle(&-normal);
-        let tilted = tilt_now.cos() - mu * tilt_now.sin();
+        let tilted = tilt(&rot).cos() - mu * tilt(&rot).sin();
         let pressure_now = if tilted > 0.0 {
             force.norm().min(f_n.max(0.0) / tilted)
         } else {
             force.norm()
         };
-        let cos_tilt_new = (rot_new * Vector3::z()).dot(&-normal);
         let worst_with = |pressure_change: f64| {
             let pressure_new = (pressure_now + pressure_change).max(0.0);
             let mut worst: f64 = 0.0;
@@ -251,17 +251,12 @@ pub fn oracle(state: &FilterState, limits: &Limits, step: &Step) -> OracleMargin
             }
             worst
         };
-        let pressed_in = ks
-            .iter()
-            .flat_map(|k| corner_moves.iter().map(move |d| k * (-normal.dot(d))))
-            .fold(f64::NEG_INFINITY, f64::max);
         m.push((
             "lateral",
             l.force.lateral_max_n - worst_with(0.0),
-            l.force.lateral_max_n - worst_with(pressed_in / cos_tilt_new),
+            l.force.lateral_max_n - worst_with(pressed_in / tilt(&rot_new).cos()),
         ));
     }
-    let tilt = |r: &UnitQuaternion<f64>| (r * Vector3::z()).angle(&-normal);
     m.push((
         "tilt",
         l.tilt_max_rad() - tilt(&rot),
